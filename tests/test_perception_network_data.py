@@ -278,3 +278,17 @@ def test_prediction_files_round_trip(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="not a readable"):
         load_prediction(tmp_path / "bad.npz")
+
+
+def test_nothing_outside_the_network_modules_imports_torch():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, uplam, uplam.perception, uplam.perception.providers, uplam.cli.app, "
+        "uplam.perception.mapillary, uplam.perception.metrics, uplam.perception.prediction_io, "
+        "uplam.perception.synthetic_source, uplam.perception.augment, uplam.config; "
+        "uplam.load_config(); print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

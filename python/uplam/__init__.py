@@ -33,6 +33,7 @@ _LAZY_ATTRIBUTES: dict[str, str] = {
     "GridWindow": "uplam.geometry",
     "UplamConfig": "uplam.config",
     "load_config": "uplam.config",
+    "EvidentialSegmenter": "uplam.perception.inference",
 }
 
 if TYPE_CHECKING:
@@ -49,6 +50,7 @@ if TYPE_CHECKING:
     )
     from uplam.data.registry import DataloaderRegistry
     from uplam.geometry import GridWindow
+    from uplam.perception.inference import EvidentialSegmenter
 
 __all__ = [
     "PAPER_TAXONOMY",
@@ -58,6 +60,7 @@ __all__ = [
     "ClassTaxonomy",
     "DataloaderRegistry",
     "Dataset",
+    "EvidentialSegmenter",
     "Frame",
     "GridWindow",
     "GroundTruthMap",

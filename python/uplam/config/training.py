@@ -25,7 +25,7 @@ class NetworkConfig(ConfigModel):
 
     Stage ``i`` (0-based) has ``min(base_width * 2**i, max_width)`` channels at stride
     ``2**(i + 1)``; the decoder fuses all stages down to stride 4 with ``decoder_width``
-    channels. The defaults (about 0.4 M parameters) train on a 2-core CPU at low resolution.
+    channels. The defaults (0.63 M parameters) train on a 2-core CPU at low resolution.
     """
 
     base_width: int = Field(16, ge=4, le=512, description="channels of the first stage")
