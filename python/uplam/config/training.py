@@ -119,7 +119,10 @@ class TrainingConfig(ConfigModel):
     max_val_images: int | None = Field(None, ge=1, description="validate on at most this many")
     checkpoint_every_epochs: int = Field(10, ge=1)
     time_budget_s: float | None = Field(
-        None, gt=0, description="stop after the first epoch that ends past this wall time"
+        None,
+        gt=0,
+        description="stop after the first epoch that ends past this wall time (seconds of "
+        "training and validation; loading and caching the samples excluded)",
     )
     seed: int = 0
 

@@ -303,7 +303,7 @@ def train(
             step += 1
             n_batches += 1
             for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + float(v)
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
         record: dict[str, Any] = {
             "epoch": epoch,
             "lr": lr,
