@@ -191,6 +191,20 @@ def test_training_records_annealing_and_validation(tmp_path):
     assert summary["epochs_completed"] == 3
 
 
+def test_class_weights_enter_the_pixel_weights(tmp_path):
+    cfg = tiny_config(
+        "training.class_weights=[1, 2, 3, 4, 0.5]", "training.small_instance_weight=1"
+    )
+    samples = TrainingSamples(DriveLabelSource(FakeDrive(1)), cfg.training, PAPER_TAXONOMY)
+    item = samples[0]
+    labelled = item["target"] >= 0
+    expected = np.array([1, 2, 3, 4, 0.5], np.float32)[item["target"][labelled]]
+    np.testing.assert_array_equal(item["pixel_weight"][labelled], expected)
+    bad = tiny_config("training.class_weights=[1, 2]")
+    with pytest.raises(ValueError, match="expected 5 values"):
+        train(bad, DriveLabelSource(FakeDrive(2)), tmp_path, progress=False)
+
+
 def _checkpoint(tmp_path, image_scale=1.0):
     meta = _meta()
     meta.image_scale = image_scale

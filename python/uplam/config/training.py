@@ -84,6 +84,11 @@ class TrainingConfig(ConfigModel):
     center_loss_weight: float = Field(200.0, ge=0, description="heatmap MSE weight")
     offset_loss_weight: float = Field(0.01, ge=0, description="offset L1 weight (pixel units)")
     center_sigma_px: float = Field(8.0, gt=0, description="Gaussian of the center heatmap (px)")
+    class_weights: list[float] | None = Field(
+        None,
+        description="semantic loss weight per class, K + 1 values (the classes, then void); "
+        "None: all 1",
+    )
     small_instance_weight: float = Field(
         3.0, ge=1, description="semantic loss weight of pixels of small thing instances"
     )
@@ -132,6 +137,8 @@ class TrainingConfig(ConfigModel):
             raise ValueError(
                 f"scale_min ({self.scale_min}) must not exceed scale_max ({self.scale_max})"
             )
+        if self.class_weights is not None and any(w < 0 for w in self.class_weights):
+            raise ValueError(f"class_weights: expected values >= 0, got {self.class_weights}")
         if any(m < 1 for m in self.lr_milestones) or self.lr_milestones != sorted(
             self.lr_milestones
         ):

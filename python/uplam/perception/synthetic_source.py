@@ -6,8 +6,9 @@ A drive qualifies when it implements the protocol of ``uplam.simulation.Syntheti
 - ``dataset.labels(index, camera)`` -> the ground-truth class image ((H, W) uint8, class ids
   ``0 .. K-1``, ``VOID_ID`` for background) and instance image ((H, W) integer, 0 = none), as a
   pair ``(classes, instances)`` or as an object with ``.classes`` and ``.instances``;
-- the RGB image from ``dataset.image(index, camera)`` where the dataset has that method (cheap:
-  no LiDAR), else from ``dataset[index].images[camera]``.
+- the RGB image from ``dataset.image(index, camera)`` or ``dataset.read_image(index, camera)``
+  (``FolderDataset``) where the dataset has one of them (cheap: no LiDAR, no perception), else
+  from ``dataset[index].images[camera]``.
 
 One sample per (frame, camera), frames in order, cameras in calibration order.
 """
@@ -68,7 +69,7 @@ class DriveLabelSource:
         self.frames = (
             tuple(range(len(dataset))) if frames is None else tuple(int(f) for f in frames)
         )
-        self._image = getattr(dataset, "image", None)
+        self._image = getattr(dataset, "image", None) or getattr(dataset, "read_image", None)
 
     def __len__(self) -> int:
         return len(self.frames) * len(self.cameras)
@@ -80,7 +81,10 @@ class DriveLabelSource:
         camera = self.cameras[index % len(self.cameras)]
         name = f"{frame:06d}_{camera}"
         if callable(self._image):
-            image = np.asarray(self._image(frame, camera))
+            image = self._image(frame, camera)
+            if image is None:
+                raise ValueError(f"frame {frame} has no image of camera {camera!r}")
+            image = np.asarray(image)
         else:
             images = self.dataset[frame].images
             if camera not in images:

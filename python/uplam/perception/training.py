@@ -129,12 +129,17 @@ class TrainingSamples(TorchDataset):
         t = instance_targets(
             aug.classes, aug.instances, self.taxonomy.thing_ids, cfg.center_sigma_px
         )
-        weight = np.ones(aug.classes.shape, np.float32)
+        target = encode_target(aug.classes, k)
+        if cfg.class_weights is None:
+            weight = np.ones(aug.classes.shape, np.float32)
+        else:
+            # index -1 (ignore) picks the last entry; those pixels are dropped by the loss
+            weight = np.asarray(cfg.class_weights, np.float32)[target]
         small = (t.areas > 0) & (t.areas < cfg.small_instance_area_px)
-        weight[small] = cfg.small_instance_weight
+        weight[small] *= cfg.small_instance_weight
         return {
             "image": aug.image,
-            "target": encode_target(aug.classes, k),
+            "target": target,
             "pixel_weight": weight,
             "heatmap": t.heatmap[None],
             "offsets": t.offsets,
@@ -226,6 +231,11 @@ def train(
         train_source, val_source = split_trailing(train_source, cfg.val_fraction)
     if len(train_source) == 0:
         raise ValueError("no training samples")
+    if cfg.class_weights is not None and len(cfg.class_weights) != taxonomy.num_classes + 1:
+        raise ValueError(
+            f"training.class_weights: expected {taxonomy.num_classes + 1} values (the "
+            f"{taxonomy.num_classes} classes, then void), got {len(cfg.class_weights)}"
+        )
     train_resized = ResizedSource(train_source, cfg.image_scale, cfg.cache_samples, progress)
     samples = TrainingSamples(train_resized, cfg, taxonomy)
     # validation runs at the labels' native size; caching only avoids re-reading files
