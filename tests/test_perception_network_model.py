@@ -64,8 +64,11 @@ def tiny_model(seed=0):
     return EvidentialPanopticNet(4, TINY)
 
 
-def test_forward_shapes_and_bad_input():
-    model = tiny_model().eval()
+@pytest.mark.parametrize("decoder_stride", [4, 2])
+def test_forward_shapes_and_bad_input(decoder_stride):
+    torch.manual_seed(0)
+    model = EvidentialPanopticNet(4, TINY.model_copy(update={"decoder_stride": decoder_stride}))
+    model.eval()
     with torch.no_grad():
         out = model(torch.zeros(2, 3, 21, 30))
     assert out["semantic"].shape == (2, 5, 21, 30)

@@ -33,6 +33,9 @@ class NetworkConfig(ConfigModel):
     num_stages: int = Field(4, ge=2, le=6, description="encoder stages (deepest stride 2**n)")
     blocks_per_stage: int = Field(1, ge=0, le=8, description="residual blocks after each stride")
     decoder_width: int = Field(48, ge=4, le=512, description="channels of the FPN decoder")
+    decoder_stride: Literal[2, 4] = Field(
+        4, description="finest stride of the decoder and the heads (2: sharper thin structures)"
+    )
     head_width: int = Field(32, ge=4, le=512, description="channels of each head's 3x3 conv")
 
 

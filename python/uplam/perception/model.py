@@ -7,7 +7,8 @@ Architecture (sizes from :class:`uplam.config.training.NetworkConfig`):
   ``min(base_width * 2**i, max_width)`` channels at stride ``2**(i + 1)``. The deepest stage
   gets image-level context: its global average, broadcast and fused by a 1x1 conv (the image
   pooling branch of ASPP).
-- Decoder: FPN top-down path to stride 4 with ``decoder_width`` channels, shared by the heads.
+- Decoder: FPN top-down path down to ``decoder_stride`` (4, or 2 for thin structures such as
+  lane lines at low resolution) with ``decoder_width`` channels, shared by the heads.
 - Heads (3x3 conv ``head_width`` + 1x1 conv, each upsampled bilinearly to the input size):
   semantic logits with K + 1 channels (the K classes, then void); the instance center heatmap
   (1 channel, a sigmoid in [0, 1], regressed with MSE; bounded so that the large heatmap
@@ -82,16 +83,18 @@ class Encoder(nn.Module):
 
 
 class FPNDecoder(nn.Module):
-    """Top-down fusion of encoder features from the deepest stride down to stride 4."""
+    """Top-down fusion of encoder features from the deepest stride down to ``stride``."""
 
-    def __init__(self, widths: list[int], width: int) -> None:
+    def __init__(self, widths: list[int], width: int, stride: int = 4) -> None:
         super().__init__()
-        # features[0] is stride 2; the decoder uses strides 4 .. deepest
-        self.lateral = nn.ModuleList([nn.Conv2d(c, width, 1, bias=False) for c in widths[1:]])
-        self.smooth = nn.ModuleList([ConvBNReLU(width, width) for _ in widths[1:]])
+        # features[i] has stride 2 ** (i + 1); the decoder uses those of stride >= ``stride``
+        self.first = {2: 0, 4: 1}[stride]
+        used = widths[self.first :]
+        self.lateral = nn.ModuleList([nn.Conv2d(c, width, 1, bias=False) for c in used])
+        self.smooth = nn.ModuleList([ConvBNReLU(width, width) for _ in used])
 
     def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
-        feats = features[1:]
+        feats = features[self.first :]
         y = self.smooth[-1](self.lateral[-1](feats[-1]))
         for i in range(len(feats) - 2, -1, -1):
             lat = self.lateral[i](feats[i])
@@ -119,7 +122,7 @@ class EvidentialPanopticNet(nn.Module):
         self.stride = 2**self.config.num_stages
         self.encoder = Encoder(self.config)
         d = self.config.decoder_width
-        self.decoder = FPNDecoder(self.encoder.widths, d)
+        self.decoder = FPNDecoder(self.encoder.widths, d, self.config.decoder_stride)
         self.semantic_head = Head(d, self.config.head_width, num_classes + 1)
         self.center_head = Head(d, self.config.head_width, 1)
         self.offset_head = Head(d, self.config.head_width, 2)
