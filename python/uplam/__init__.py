@@ -33,6 +33,13 @@ _LAZY_ATTRIBUTES: dict[str, str] = {
     "GridWindow": "uplam.geometry",
     "UplamConfig": "uplam.config",
     "load_config": "uplam.config",
+    "AugmentedPoints": "uplam.mapping",
+    "MapBuilder": "uplam.mapping",
+    "MapLayers": "uplam.mapping",
+    "PanopticMap": "uplam.mapping",
+    "SparseCells": "uplam.mapping",
+    "associate": "uplam.mapping",
+    "build_local_map": "uplam.mapping",
     "EvidentialSegmenter": "uplam.perception.inference",
 }
 
@@ -50,11 +57,21 @@ if TYPE_CHECKING:
     )
     from uplam.data.registry import DataloaderRegistry
     from uplam.geometry import GridWindow
+    from uplam.mapping import (
+        AugmentedPoints,
+        MapBuilder,
+        MapLayers,
+        PanopticMap,
+        SparseCells,
+        associate,
+        build_local_map,
+    )
     from uplam.perception.inference import EvidentialSegmenter
 
 __all__ = [
     "PAPER_TAXONOMY",
     "VOID_ID",
+    "AugmentedPoints",
     "Calibration",
     "CameraCalibration",
     "ClassTaxonomy",
@@ -65,10 +82,16 @@ __all__ = [
     "GridWindow",
     "GroundTruthMap",
     "LandmarkTable",
+    "MapBuilder",
+    "MapLayers",
+    "PanopticMap",
     "PerceptionImage",
     "SemanticClass",
+    "SparseCells",
     "UplamConfig",
     "__version__",
+    "associate",
+    "build_local_map",
     "load_config",
 ]
 
