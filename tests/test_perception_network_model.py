@@ -341,3 +341,25 @@ def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
         ],
     )
     assert res.exit_code == 1 and "safetensors" in res.output
+
+
+def test_mapping_runs_on_the_network_perception(tmp_path):
+    from mapping_helpers import camera, random_points
+    from uplam.mapping import MapBuilder
+    from uplam.perception.providers import resolve_perception
+
+    provider = resolve_perception(f"checkpoint:{_checkpoint(tmp_path)}", "cpu")
+    cam = camera("front")
+    rng = np.random.default_rng(0)
+    frame = Frame(
+        0,
+        0.0,
+        random_points(rng, 2000, bad_fraction=0.0),
+        Calibration({"front": cam}),
+        {"front": rng.integers(0, 256, (cam.height, cam.width, 3), dtype=np.uint8)},
+        pose_world_vehicle=np.eye(4),
+    )
+    builder = MapBuilder()
+    report = builder.integrate(frame, provider(frame))
+    assert report.integrated + builder.counters.association.void > 0
+    assert builder.map.taxonomy == PAPER_TAXONOMY
