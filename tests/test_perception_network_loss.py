@@ -21,6 +21,15 @@ from uplam.perception.loss import (  # noqa: E402
 )
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread is as fast and does not fight other jobs for the cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def np_alpha(o):
     return np.logaddexp(0.0, o) + 1.0
 

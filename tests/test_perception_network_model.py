@@ -30,6 +30,16 @@ from uplam.perception.model import EvidentialPanopticNet  # noqa: E402
 from uplam.perception.synthetic_source import DriveLabelSource  # noqa: E402
 from uplam.perception.training import TrainingSamples, _collate, train  # noqa: E402
 
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread is as fast and does not fight other jobs for the cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 TINY = NetworkConfig(
     base_width=8, max_width=16, num_stages=3, blocks_per_stage=1, decoder_width=16, head_width=8
 )
@@ -92,7 +102,7 @@ def test_overfitting_one_tiny_batch_drives_the_loss_down():
         opt.zero_grad()
         terms["total"].backward()
         opt.step()
-        losses.append(float(terms["total"]))
+        losses.append(float(terms["total"].detach()))
     assert losses[-1] < 0.5 * losses[0], losses
 
 
