@@ -33,6 +33,13 @@ _LAZY_ATTRIBUTES: dict[str, str] = {
     "GridWindow": "uplam.geometry",
     "UplamConfig": "uplam.config",
     "load_config": "uplam.config",
+    "SyntheticDrive": "uplam.simulation",
+    "FolderDataset": "uplam.datasets.folder",
+    "GlobalMap": "uplam.localization",
+    "LocalMap": "uplam.localization",
+    "Localizer": "uplam.localization",
+    "ParticleFilter": "uplam.localization",
+    "simulate_odometry": "uplam.localization",
     "AugmentedPoints": "uplam.mapping",
     "MapBuilder": "uplam.mapping",
     "MapLayers": "uplam.mapping",
@@ -40,6 +47,8 @@ _LAZY_ATTRIBUTES: dict[str, str] = {
     "SparseCells": "uplam.mapping",
     "associate": "uplam.mapping",
     "build_local_map": "uplam.mapping",
+    "DriveSpec": "uplam.distributed",
+    "TileStore": "uplam.distributed",
     "EvidentialSegmenter": "uplam.perception.inference",
 }
 
@@ -56,7 +65,16 @@ if TYPE_CHECKING:
         PerceptionImage,
     )
     from uplam.data.registry import DataloaderRegistry
+    from uplam.datasets.folder import FolderDataset
+    from uplam.distributed import DriveSpec, TileStore
     from uplam.geometry import GridWindow
+    from uplam.localization import (
+        GlobalMap,
+        Localizer,
+        LocalMap,
+        ParticleFilter,
+        simulate_odometry,
+    )
     from uplam.mapping import (
         AugmentedPoints,
         MapBuilder,
@@ -67,6 +85,7 @@ if TYPE_CHECKING:
         build_local_map,
     )
     from uplam.perception.inference import EvidentialSegmenter
+    from uplam.simulation import SyntheticDrive
 
 __all__ = [
     "PAPER_TAXONOMY",
@@ -77,22 +96,31 @@ __all__ = [
     "ClassTaxonomy",
     "DataloaderRegistry",
     "Dataset",
+    "DriveSpec",
     "EvidentialSegmenter",
+    "FolderDataset",
     "Frame",
+    "GlobalMap",
     "GridWindow",
     "GroundTruthMap",
     "LandmarkTable",
+    "LocalMap",
+    "Localizer",
     "MapBuilder",
     "MapLayers",
     "PanopticMap",
+    "ParticleFilter",
     "PerceptionImage",
     "SemanticClass",
     "SparseCells",
+    "SyntheticDrive",
+    "TileStore",
     "UplamConfig",
     "__version__",
     "associate",
     "build_local_map",
     "load_config",
+    "simulate_odometry",
 ]
 
 

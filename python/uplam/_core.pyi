@@ -21,6 +21,179 @@ def transform_points_se2(
 def cell_indices(points: npt.NDArray[np.float64], resolution: float) -> npt.NDArray[np.int64]:
     """(N, 2) float64 meters -> (N, 2) int64 floor(points / resolution)."""
 
+# --- simulation (rust/python/src/simulation.rs) ---------------------------------------------
+
+class SimScene:
+    """A static scene for ray casting (the synthetic town): flat ground z = 0 whose material
+    per BEV cell is ``ground_materials`` ((ny, nx) uint8, row = iy - iy0, column = ix - ix0,
+    cells of ``resolution`` m, ``ground_origin`` = (ix0, iy0)), ``outside_material`` beyond;
+    boxes (M, 7) float64 [cx, cy, half_x, half_y, yaw, z0, z1] rotated by yaw about z;
+    cylinders (P, 5) float64 [cx, cy, radius, z0, z1]; per primitive a material (uint8),
+    object index (int32 >= 0) and ground-truth instance id (int32, 0 = none).
+
+    Every cast returns a dict of arrays: ``t`` float64 (inf = nothing hit), ``material``
+    uint8 (255 = nothing), ``object`` int32 (-1 = ground or nothing), ``instance`` int32,
+    ``face`` uint8, ``cos_incidence`` float32, and for cameras and ray batches ``normal``
+    and ``point`` (..., 3) float32 in the world frame.
+    """
+
+    def __init__(
+        self,
+        boxes: npt.NDArray[np.float64],
+        box_material: npt.NDArray[np.uint8],
+        box_object: npt.NDArray[np.int32],
+        box_instance: npt.NDArray[np.int32],
+        cylinders: npt.NDArray[np.float64],
+        cylinder_material: npt.NDArray[np.uint8],
+        cylinder_object: npt.NDArray[np.int32],
+        cylinder_instance: npt.NDArray[np.int32],
+        ground_materials: npt.NDArray[np.uint8],
+        ground_origin: tuple[int, int],
+        resolution: float,
+        outside_material: int,
+    ) -> None: ...
+    @property
+    def num_primitives(self) -> int: ...
+    @property
+    def num_boxes(self) -> int: ...
+    def lidar_scan(
+        self,
+        pose_world_lidar: npt.NDArray[np.float64],
+        elevations: npt.NDArray[np.float64],
+        azimuth_steps: int,
+        min_range: float,
+        max_range: float,
+    ) -> dict[str, np.ndarray]:
+        """One revolution, arrays of shape (beams, azimuth_steps); t is the range (m)."""
+    def render_camera(
+        self,
+        pose_world_camera: npt.NDArray[np.float64],
+        intrinsics: npt.NDArray[np.float64],
+        width: int,
+        height: int,
+        max_depth: float,
+    ) -> dict[str, np.ndarray]:
+        """One ray per pixel center, arrays of shape (height, width); t is the depth (m)."""
+    def cast_rays(
+        self,
+        origins: npt.NDArray[np.float64],
+        dirs: npt.NDArray[np.float64],
+        t_max: npt.NDArray[np.float64],
+    ) -> dict[str, np.ndarray]:
+        """(N, 3) origins and directions (world), t_max (N,) or (1,); arrays of shape (N,)."""
+
+def gaussian_blur(
+    image: npt.NDArray[np.float32], sigma: float, truncate: float = 4.0
+) -> npt.NDArray[np.float32]:
+    """(H, W, C) float32 blurred over H and W (edge-clamped, like scipy's mode="nearest")."""
+
+def evidential_logits(
+    scores: npt.NDArray[np.float32],
+    distance: npt.NDArray[np.float32],
+    noise: npt.NDArray[np.float32],
+    noise_factor: int,
+    gain: npt.NDArray[np.float32],
+    gain_factor: int,
+    class_gain: npt.NDArray[np.float32],
+    logit_gain: float,
+    gain_half_distance: float,
+    score_noise: float,
+    noise_distance: float,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
+    """The simulated perception's last step: (logits (H, W, K), alpha (H, W, K), argmax
+    over the K + 1 channels (H, W)); see uplam.simulation.perception."""
+
+def shade_rgb(
+    material: npt.NDArray[np.uint8],
+    object: npt.NDArray[np.int32],
+    face: npt.NDArray[np.uint8],
+    instance: npt.NDArray[np.int32],
+    normal: npt.NDArray[np.float32],
+    point: npt.NDArray[np.float32],
+    depth: npt.NDArray[np.float64],
+    material_colors: npt.NDArray[np.float32],
+    object_colors: npt.NDArray[np.float32],
+    landmark_boxes: npt.NDArray[np.float64],
+    *,
+    sign_material: int,
+    sign_back_color: list[float],
+    light_material: int,
+    lamp_phase: int,
+    lamp_radius: float,
+    lamp_heights: list[float],
+    lamp_colors: list[list[float]],
+    lamp_dim: float,
+    sun: list[float],
+    ambient: float,
+    diffuse: float,
+    textures: list[tuple[float, float, int]],
+    haze_distance: float,
+    sky_color: list[float],
+    sky_gradient: tuple[float, float],
+    exposure: list[float],
+    pixel_noise: float,
+    noise_seed: int,
+) -> npt.NDArray[np.uint8]:
+    """(H, W, 3) uint8 RGB image of a camera render; see uplam.simulation.camera."""
+
+# --- localization (uplam.localization) -----------------------------------------------------
+
+def score_particles(
+    particles: npt.NDArray[np.float64],
+    global_labels: npt.NDArray[np.uint8],
+    global_instances: npt.NDArray[np.int32] | None,
+    flagged: bool,
+    window: tuple[int, int, float],
+    local_xy: npt.NDArray[np.float64],
+    local_classes: npt.NDArray[np.uint8],
+    local_uncertainty: npt.NDArray[np.float32],
+    local_instances: npt.NDArray[np.int32],
+    num_classes: int,
+    metric: str,
+    regularizer: float | None,
+    use_uncertainty: bool,
+    uncertainty_eps: float,
+    use_instances: bool,
+    instance_mean: str = "matched",
+) -> tuple[
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.uint32],
+    npt.NDArray[np.uint32],
+]:
+    """(P, 3) particles vs a (ny, nx) global raster and M local cells -> per particle
+    (ln w, class score, mIoU_L, compared cells, matched instances). window: (ix0, iy0, res)."""
+
+def pack_global_labels(
+    classes: npt.NDArray[np.uint8], instances: npt.NDArray[np.int32], num_classes: int
+) -> npt.NDArray[np.uint8]:
+    """(ny, nx) labels with bit 7 set on informative cells that have an instance id."""
+
+def resample(
+    weights: npt.NDArray[np.float64], n: int, method: str, seed: int
+) -> npt.NDArray[np.int64]:
+    """n parent indices (ascending) drawn from (P,) weights by method, seeded PCG64."""
+
+def kld_sample_size(
+    particles: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+    bin_xy: float,
+    bin_yaw: float,
+    epsilon: float,
+    z: float,
+    min_particles: int,
+    max_particles: int,
+    seed: int,
+) -> tuple[int, int]:
+    """(particles to draw, occupied bins) by Fox's KLD bound on a sequential draw."""
+
+def kld_required_particles(k: int, epsilon: float, z: float) -> float:
+    """Fox's n(k), rounded up."""
+
+def pcg64_uniform(seed: int, n: int) -> npt.NDArray[np.float64]:
+    """n uniforms in [0, 1) from the core's PCG64 seeded with seed."""
+
 # --- mapping (uplam-core grid; wrapped by uplam.mapping) -----------------------------------
 
 GRID_VOID_ID: int

@@ -9,5 +9,8 @@
 pub mod error;
 pub mod geometry;
 pub mod grid;
+pub mod localization;
+pub mod parallel;
+pub mod sim;
 
 pub use error::{CoreError, Result};

@@ -7,7 +7,9 @@ use pyo3::prelude::*;
 
 mod errors;
 mod geometry;
+mod localization;
 mod mapping;
+mod simulation;
 mod validate;
 
 #[pymodule]
@@ -15,6 +17,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     errors::register(m)?;
     geometry::register(m)?;
+    simulation::register(m)?;
+    localization::register(m)?;
     mapping::register(m)?;
     Ok(())
 }

@@ -1,0 +1,331 @@
+"""Fleet-scale map building: many drives, partitioned over workers, merged tile by tile.
+
+The build, for drives ``D1 .. Dn`` and a cluster (or this process):
+
+1. every drive is cut into partitions of ``distributed.chunk_frames`` consecutive frames
+   (:func:`~uplam.distributed.drives.plan_partitions`); one task per partition opens its
+   drive, builds a partial map with the Rust grid and keeps it on its worker;
+2. the client gathers only the partial maps' summaries (blocks touched, landmark tables,
+   per-frame reports) and folds the landmark tables in partition order
+   (:func:`~uplam.distributed.landmarks.merge_landmark_tables`), which fixes every partial
+   map's renaming of landmark ids;
+3. per block of ``block_tiles`` x ``block_tiles`` tiles: one task per partial map that
+   observed it cuts out the block's cells (renamed ids), then a tree of merge tasks of
+   fan-in ``merge_fan_in`` reduces them; the root writes the block into the tile store
+   (or hands it back when the build keeps the map in memory);
+4. the client writes the tile index and landmarks and marks the store complete.
+
+Deterministic: the cells are bit-identical to those of one ``MapBuilder`` per drive merged
+in order (fixed-point sums; any partitioning, any number of workers), and so is the landmark
+table (tracks continued across chunk borders; ids by first appearance; point sums up to
+float64 rounding). The instance layer keeps, per cell, the smallest id among the landmarks
+hitting it, decided per partial map before renaming: in a cell hit by two landmarks it can
+name the other one than a single-process build does.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+import uuid
+from collections.abc import Sequence
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from uplam.config import UplamConfig
+from uplam.data.registry import DataloaderRegistry
+from uplam.distributed.drives import DriveSpec, Partition, plan_partitions
+from uplam.distributed.executor import DaskExecutor, LocalExecutor, connect
+from uplam.distributed.landmarks import LandmarkRemap, merge_landmark_tables
+from uplam.distributed.partial import (
+    CellBlock,
+    GridSpec,
+    PartialSummary,
+    build_partial,
+    build_partial_file,
+    empty_raw,
+    merge_pieces,
+    partial_file_name,
+    select_block,
+    select_block_file,
+    summarize,
+)
+from uplam.mapping.landmarks import LandmarkData
+from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
+
+
+@dataclass(frozen=True, eq=False)
+class BuildResult:
+    """What :func:`build_map` produced.
+
+    store: the tile store (when a store path was given), else None; map: the map in memory
+    (when no store path was given), else None; landmarks: the merged landmark data; reports:
+    per-frame columns (``drive``, ``index``, ``timestamp`` and the counters of
+    :class:`uplam.mapping.FrameReport`; (F,) arrays, drives and frames in order); counters:
+    their totals;
+    partitions, blocks, workers: the size of the job; timings_s: seconds per stage.
+    """
+
+    store: Any
+    map: PanopticMap | None
+    landmarks: LandmarkData
+    reports: dict[str, np.ndarray]
+    counters: dict[str, int]
+    partitions: int
+    blocks: int
+    workers: int
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def open_map(self) -> PanopticMap:
+        """The whole map in memory (from the store when there is one)."""
+        if self.map is not None:
+            return self.map
+        return self.store.load()
+
+
+def _sum_counters(summaries: Sequence[PartialSummary]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for s in summaries:
+        for key, value in s.counters.items():
+            total[key] = total.get(key, 0) + int(value)
+    return total
+
+
+def _union_bounds(summaries: Sequence[PartialSummary]) -> tuple[int, int, int, int] | None:
+    b = [s.tile_bounds for s in summaries if s.tile_bounds is not None]
+    if not b:
+        return None
+    return (min(x[0] for x in b), min(x[1] for x in b), max(x[2] for x in b), max(x[3] for x in b))
+
+
+def _chunks(items: list[Any], size: int) -> list[list[Any]]:
+    return [items[i : i + size] for i in range(0, len(items), size)]
+
+
+def build_map(
+    drives: Sequence[DriveSpec | str | Path],
+    config: UplamConfig | None = None,
+    *,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    client: Any = None,
+    store: str | Path | None = None,
+    overwrite: bool = False,
+    registry: DataloaderRegistry | None = None,
+    progress: bool = False,
+) -> BuildResult:
+    """Build one map from ``drives`` (see the module docstring).
+
+    drives: :class:`DriveSpec` (or paths, opened with the guessed dataloader); config: grid,
+    landmarks and the ``distributed`` section (chunking, blocks, fan-in, retries,
+    compression); scheduler: None (in this process, no dask needed), ``"local"`` (a
+    LocalCluster of ``workers`` processes) or a scheduler address; client: an existing
+    ``distributed.Client`` instead of ``scheduler``; store: a folder for the tile store
+    (needed for maps larger than memory; None keeps the map in memory); overwrite: replace an
+    existing store. Raises ValueError / FileNotFoundError / ImportError on bad input before
+    any task runs.
+    """
+    cfg = config if config is not None else UplamConfig()
+    specs = [d if isinstance(d, DriveSpec) else DriveSpec(str(d)) for d in drives]
+    if not specs:
+        raise ValueError("drives: give at least one drive")
+    if client is not None and scheduler is not None:
+        raise ValueError("give either client or scheduler, not both")
+    if store is not None:
+        from uplam.distributed.store import _zarr
+
+        _zarr()
+        if Path(store).exists() and not overwrite:
+            raise FileExistsError(f"{store}: already exists (pass overwrite=True to replace it)")
+    resolved = [s.resolved(registry) for s in specs]
+    dist = cfg.distributed
+    context: AbstractContextManager[Any]
+    if client is not None:
+        context = nullcontext(DaskExecutor(client, dist.retries))
+    elif scheduler is not None:
+        context = connect(scheduler, workers, dist.retries)
+    else:
+        context = nullcontext(LocalExecutor())
+    with context as executor:
+        job = _Job(executor, cfg, plan_partitions(resolved, dist.chunk_frames), progress)
+        if store is None:
+            return job.run(None, None, overwrite)
+        # partial maps go to files beside the store, so memory does not grow with the map
+        where = Path(store).expanduser().resolve()
+        scratch = where.with_name(where.name + ".partials")
+        if scratch.exists():
+            shutil.rmtree(scratch)
+        scratch.mkdir(parents=True)
+        try:
+            return job.run(where, scratch, overwrite)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+class _Job:
+    """One build: submits the tasks of the module docstring's steps 1-4 to ``executor``."""
+
+    def __init__(
+        self, executor: Any, cfg: UplamConfig, partitions: list[Partition], progress: bool
+    ) -> None:
+        self.executor = executor
+        self.cfg = cfg
+        self.cfg_data = cfg.model_dump(mode="json")
+        self.grid = GridSpec.from_config(cfg)
+        self.partitions = partitions
+        self.progress = progress
+        self.run_id = uuid.uuid4().hex[:8]
+        self.timings: dict[str, float] = {}
+
+    def key(self, kind: str, *parts: object) -> str:
+        """A task key unique to this build, readable on the Dask dashboard."""
+        return "-".join(["uplam", kind, self.run_id, *map(str, parts)])
+
+    def build_partials(self, scratch: Path | None) -> tuple[list[Any], list[PartialSummary]]:
+        """Step 1: a handle per partition for the block cuts (a file path when the partial
+        maps go to ``scratch``, else the future holding the map) and the summaries."""
+        ex = self.executor
+        show = self.progress and isinstance(ex, LocalExecutor)
+        parts = tqdm(self.partitions, desc="partials", unit="part", disable=not show)
+        if scratch is not None:
+            handles: list[Any] = [
+                str(scratch / partial_file_name(p.index)) for p in self.partitions
+            ]
+            summaries = [
+                ex.submit(
+                    build_partial_file,
+                    p,
+                    self.cfg_data,
+                    str(scratch),
+                    key=self.key("partial", p.index),
+                )
+                for p in parts
+            ]
+        else:
+            handles = [
+                ex.submit(build_partial, p, self.cfg_data, key=self.key("partial", p.index))
+                for p in parts
+            ]
+            summaries = [
+                ex.submit(summarize, h, key=self.key("summary", i)) for i, h in enumerate(handles)
+            ]
+        return handles, ex.gather(summaries, desc="partials", progress=self.progress)
+
+    def reduce_block(
+        self,
+        block: tuple[int, int],
+        sources: list[tuple[Any, LandmarkRemap]],
+        from_files: bool,
+        target: Any,
+    ) -> Any:
+        """Step 3 for one block: cut it out of every partial map, merge the pieces in a tree
+        of fan-in ``merge_fan_in``; the root writes the block (``target``) or returns it."""
+        from uplam.distributed import store as tile_store
+
+        ex, tag = self.executor, f"{block[0]}_{block[1]}"
+        select = select_block_file if from_files else select_block
+        level = [
+            ex.submit(select, handle, block, remap, key=self.key("select", tag, i))
+            for i, (handle, remap) in enumerate(sources)
+        ]
+        fan, depth = self.cfg.distributed.merge_fan_in, 0
+        while len(level) > fan:
+            level = [
+                ex.submit(
+                    merge_pieces, self.grid, block, group, key=self.key("merge", tag, depth, j)
+                )
+                for j, group in enumerate(_chunks(level, fan))
+            ]
+            depth += 1
+        if target is not None:
+            return ex.submit(
+                tile_store.merge_and_write, target, block, level, key=self.key("write", tag)
+            )
+        return ex.submit(merge_pieces, self.grid, block, level, key=self.key("root", tag))
+
+    def run(self, store: Path | None, scratch: Path | None, overwrite: bool) -> BuildResult:
+        from uplam.distributed import store as tile_store
+
+        cfg, t0 = self.cfg, time.perf_counter()
+        handles, summaries = self.build_partials(scratch)
+        self.timings["partials"] = time.perf_counter() - t0
+
+        t1 = time.perf_counter()
+        landmarks, remaps = merge_landmark_tables(
+            [s.landmark_part() for s in summaries], cfg.landmarks.track_radius_m
+        )
+        touching: dict[tuple[int, int], list[int]] = {}
+        for s in summaries:
+            for bx, by in s.blocks:
+                touching.setdefault((int(bx), int(by)), []).append(s.partition)
+        blocks = sorted(touching, key=lambda b: (b[1], b[0]))
+        target = None
+        if store is not None:
+            target = tile_store.create_store(
+                store,
+                self.grid,
+                cfg.taxonomy(),
+                _union_bounds(summaries),
+                track_radius_m=cfg.landmarks.track_radius_m,
+                compression_level=cfg.distributed.compression_level,
+                overwrite=overwrite,
+            )
+        roots = [
+            self.reduce_block(
+                block,
+                [(handles[i], remaps[i]) for i in touching[block]],
+                scratch is not None,
+                target,
+            )
+            for block in blocks
+        ]
+        results = self.executor.gather(roots, desc="blocks", progress=self.progress)
+        self.timings["merge"] = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        opened = in_memory = None
+        if target is not None:
+            opened = tile_store.finalize_store(target, results, landmarks)
+        else:
+            in_memory = _assemble(results, self.grid, cfg, landmarks)
+        self.timings["finalize"] = time.perf_counter() - t2
+        with_rows = [s.reports for s in summaries if s.reports["drive"].size]
+        reports = {
+            name: np.concatenate([r[name] for r in with_rows]) for name in (with_rows or [{}])[0]
+        }
+        return BuildResult(
+            store=opened,
+            map=in_memory,
+            landmarks=landmarks,
+            reports=reports,
+            counters=_sum_counters(summaries),
+            partitions=len(self.partitions),
+            blocks=len(blocks),
+            workers=self.executor.workers,
+            timings_s=self.timings,
+        )
+
+
+def _assemble(
+    blocks: Sequence[CellBlock], grid: GridSpec, cfg: UplamConfig, landmarks: LandmarkData
+) -> PanopticMap:
+    """One in-memory map from merged blocks (cells of different blocks never overlap)."""
+    if blocks:
+        raw = RawCells(
+            **{n: np.concatenate([getattr(b.raw, n) for b in blocks]) for n in RAW_FIELDS}
+        )
+    else:
+        raw = empty_raw(grid.num_classes)
+    return PanopticMap.from_raw_cells(
+        raw,
+        cfg.taxonomy(),
+        grid.resolution,
+        grid.tile_size,
+        landmarks,
+        track_radius_m=cfg.landmarks.track_radius_m,
+    )
