@@ -15,6 +15,7 @@ from uplam.config.base import ConfigModel
 from uplam.config.distributed import DistributedConfig
 from uplam.config.localization import InjectionConfig, KldConfig, MotionNoiseConfig
 from uplam.config.simulation import SimulationConfig
+from uplam.config.training import TrainingConfig
 
 
 class ClassSpec(ConfigModel):
@@ -130,6 +131,7 @@ class UplamConfig(ConfigModel):
     run: RunConfig = Field(default_factory=RunConfig)
     distributed: DistributedConfig = Field(default_factory=DistributedConfig)
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
+    training: TrainingConfig = Field(default_factory=TrainingConfig)
 
     @field_validator("classes")
     @classmethod
