@@ -113,6 +113,12 @@ class DriveConfig(ConfigModel):
         0.25, ge=0.0, le=1.0, description="per junction: stop at the stop line (red light, sign)"
     )
     stop_duration_s: float = Field(2.0, ge=0.0, description="standstill time at a stop")
+    time_offset_s: float = Field(
+        0.0,
+        ge=0.0,
+        description="frame i is where the vehicle is at i / rate_hz + this offset (timestamps "
+        "still start at 0): a second pass of the same route, sampled between the first's poses",
+    )
 
 
 class LidarSimConfig(ConfigModel):
@@ -218,6 +224,12 @@ class SimulationConfig(ConfigModel):
     """The synthetic town drive: ``uplam simulate`` and ``uplam.simulation.SyntheticDrive``."""
 
     seed: int = Field(0, ge=0, description="one seed for the town, the drive and all noise")
+    sensor_seed: int | None = Field(
+        None,
+        ge=0,
+        description="seed of the per-frame LiDAR, image and perception noise instead of seed "
+        "(None: seed): the same town and route observed with fresh noise",
+    )
     town: TownConfig = Field(default_factory=TownConfig)
     drive: DriveConfig = Field(default_factory=DriveConfig)
     lidar: LidarSimConfig = Field(default_factory=LidarSimConfig)

@@ -111,6 +111,12 @@ class SyntheticDrive:
     def seed(self) -> int:
         return self.config.seed
 
+    @property
+    def sensor_seed(self) -> int:
+        """Seed of the per-frame noise streams (``config.sensor_seed``, else ``config.seed``)."""
+        s = self.config.sensor_seed
+        return self.config.seed if s is None else int(s)
+
     def __len__(self) -> int:
         return len(self.trajectory)
 
@@ -158,7 +164,7 @@ class SyntheticDrive:
             and (last.perception is not None or not perception)
         ):
             return last
-        seed = self.config.seed
+        seed = self.sensor_seed
         pose = self.trajectory.poses[i]
         timings: dict[str, float] = {}
         t0 = time.perf_counter()

@@ -239,17 +239,20 @@ def generate_trajectory(
         v_knots = np.concatenate([v_knots, np.zeros(len(stop_idx))])[order]
         t_knots = np.concatenate([t_knots, t_stand])[order]
     dt = 1.0 / config.rate_hz
+    offset = config.time_offset_s
     if config.num_frames is not None:
         n = config.num_frames
     else:
         t_end = float(np.interp(config.length_m, s_knots, t_knots))
-        n = int(np.floor(t_end / dt)) + 1
+        n = max(int(np.floor((t_end - offset) / dt)) + 1, 1)
     times = np.arange(n) * dt
-    if times[-1] > t_knots[-1]:
+    # the route is sampled at times + offset; the frames' timestamps start at 0
+    route_times = times + offset
+    if route_times[-1] > t_knots[-1]:
         raise ValueError("the planned route is too short for the requested drive")
     # constant acceleration between knots, as the time stamps were computed
-    k = np.clip(np.searchsorted(t_knots, times, side="right") - 1, 0, len(t_knots) - 2)
-    tau = times - t_knots[k]
+    k = np.clip(np.searchsorted(t_knots, route_times, side="right") - 1, 0, len(t_knots) - 2)
+    tau = route_times - t_knots[k]
     seg = s_knots[k + 1] - s_knots[k]
     accel = np.where(
         seg > 0, (v_knots[k + 1] ** 2 - v_knots[k] ** 2) / np.maximum(2 * seg, 1e-12), 0.0
