@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from simulation_support import small_config
 
+from simulation_support import small_config
 from uplam.config.simulation import DriveConfig, SimulationConfig, TownConfig
 from uplam.simulation import SyntheticDrive, generate_trajectory, generate_world
 
