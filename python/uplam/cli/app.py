@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from uplam import __version__
-from uplam.cli import config_cmd, localize_cmd, map_cmd, simulate_cmd
+from uplam.cli import config_cmd, demo_cmd, localize_cmd, map_cmd, simulate_cmd
 
 app = typer.Typer(
     name="uplam",
@@ -20,6 +20,7 @@ app.add_typer(config_cmd.app, name="config")
 app.command("simulate")(simulate_cmd.simulate)
 app.command("localize")(localize_cmd.localize)
 app.command("map")(map_cmd.map_command)
+app.command("demo")(demo_cmd.demo)
 
 
 def _version_callback(value: bool) -> None:

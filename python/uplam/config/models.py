@@ -12,6 +12,7 @@ from pydantic import Field, field_validator
 
 from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
 from uplam.config.base import ConfigModel
+from uplam.config.demo import DemoConfig
 from uplam.config.distributed import DistributedConfig
 from uplam.config.localization import InjectionConfig, KldConfig, MotionNoiseConfig
 from uplam.config.simulation import SimulationConfig
@@ -130,6 +131,7 @@ class UplamConfig(ConfigModel):
     run: RunConfig = Field(default_factory=RunConfig)
     distributed: DistributedConfig = Field(default_factory=DistributedConfig)
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
+    demo: DemoConfig = Field(default_factory=DemoConfig)
 
     @field_validator("classes")
     @classmethod

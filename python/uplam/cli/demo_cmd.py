@@ -1,0 +1,58 @@
+"""``uplam demo``: the synthetic drive mapped, evaluated and localized; the paper's tables."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from uplam.config import ConfigError, load_config
+
+
+def demo(
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick",
+            help="Short drives (demo.quick_frames frames), demo.quick_particles particles and "
+            "demo.quick_seeds seeds: every table and file in about a minute.",
+        ),
+    ] = False,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", min=0, help="Town and route seed (simulation.seed)."),
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config.")] = None,
+    overrides: Annotated[
+        list[str] | None, typer.Option("--set", help="Override: section.key=value (repeatable).")
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Output folder (default: results/<timestamp>/)."),
+    ] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+) -> None:
+    """Generate the synthetic drive and a second pass through the same town, build the map
+    with all three aggregators, evaluate it, run the localization ablations over seeds, and
+    write report.md, metrics.json, details.json, figures and the resolved config."""
+    from uplam.demo import demo_config, print_tables, run_demo, write_outputs
+    from uplam.io.results import create_run_dir
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = demo_config(load_config(config, overrides or []), quick=quick, seed=seed)
+    except (ConfigError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    run_dir = Path(out) if out is not None else create_run_dir(cfg.run.results_dir)
+    start = time.perf_counter()
+    result = run_demo(cfg, progress=progress)
+    result.timings["total_s"] = round(time.perf_counter() - start, 3)
+    command = "uplam " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["demo"] else "uplam demo"
+    metrics, details = write_outputs(result, run_dir, quick=quick, command=command)
+    print_tables(metrics, details)
+    typer.echo(f"wrote {run_dir} ({result.timings['total_s']:.1f} s)")
