@@ -1,0 +1,51 @@
+"""Which cells and instances the mapping metrics count (docs/evaluation.md), on the toy map
+of test_evaluation_mapping."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from test_evaluation_mapping import perfect_layers, toy_ground_truth
+from uplam.classes import PAPER_TAXONOMY, VOID_ID
+from uplam.evaluation import evaluate_map
+
+
+def test_unobserved_cells_do_not_count():
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    layers.classes[:5] = 1  # wrong, but never observed: left out
+    layers.counts[:5] = 0
+    scores = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+    assert scores.semantic.iou[0] == 1.0
+    assert scores.semantic.evaluated_cells == int(np.count_nonzero(layers.counts))
+
+
+def test_landmark_far_from_the_observed_cells_is_no_miss():
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    # the light (columns 20-23) is never observed, nor anything within 1 m (10 cells) of it
+    layers.counts[:, 9:] = 0
+    layers.instances[:, 9:] = 0
+    layers.classes[:, 9:] = VOID_ID
+    d = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY).to_dict()
+    assert d["instances"]["light"] == {"tp": 0, "fp": 0, "fn": 0}
+    assert d["pq"]["light"] is None and d["iou"]["light"] is None
+    json.dumps(d)  # undefined values are JSON null, not NaN
+
+
+def test_over_confident_map_and_calibrated_map():
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    observed = layers.counts > 0
+    layers.classes[:5] = 1  # 150 of 390 observed cells wrong
+    layers.uncertainty[observed] = 0.0  # claims to be sure everywhere
+    s = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+    n = int(np.count_nonzero(observed))
+    assert s.uece == pytest.approx(150 / n)
+    layers.uncertainty[:5] = 1.0  # the wrong cells say they know nothing
+    s = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+    assert s.uece == 0.0
+    assert s.calibration.counts[-1] == 150 and s.calibration.accuracy[-1] == 0.0
