@@ -49,6 +49,7 @@ _LAZY_ATTRIBUTES: dict[str, str] = {
     "build_local_map": "uplam.mapping",
     "DriveSpec": "uplam.distributed",
     "TileStore": "uplam.distributed",
+    "EvidentialSegmenter": "uplam.perception.inference",
 }
 
 if TYPE_CHECKING:
@@ -83,6 +84,7 @@ if TYPE_CHECKING:
         associate,
         build_local_map,
     )
+    from uplam.perception.inference import EvidentialSegmenter
     from uplam.simulation import SyntheticDrive
 
 __all__ = [
@@ -95,6 +97,7 @@ __all__ = [
     "DataloaderRegistry",
     "Dataset",
     "DriveSpec",
+    "EvidentialSegmenter",
     "FolderDataset",
     "Frame",
     "GlobalMap",

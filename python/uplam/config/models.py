@@ -16,6 +16,7 @@ from uplam.config.demo import DemoConfig
 from uplam.config.distributed import DistributedConfig
 from uplam.config.localization import InjectionConfig, KldConfig, MotionNoiseConfig
 from uplam.config.simulation import SimulationConfig
+from uplam.config.training import TrainingConfig
 
 
 class ClassSpec(ConfigModel):
@@ -132,6 +133,7 @@ class UplamConfig(ConfigModel):
     distributed: DistributedConfig = Field(default_factory=DistributedConfig)
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     demo: DemoConfig = Field(default_factory=DemoConfig)
+    training: TrainingConfig = Field(default_factory=TrainingConfig)
 
     @field_validator("classes")
     @classmethod
