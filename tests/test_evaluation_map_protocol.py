@@ -11,6 +11,7 @@ import pytest
 from test_evaluation_mapping import perfect_layers, toy_ground_truth
 from uplam.classes import PAPER_TAXONOMY, VOID_ID
 from uplam.evaluation import evaluate_map
+from uplam.evaluation.instances import footprint_coverage
 
 
 def test_unobserved_cells_do_not_count():
@@ -49,3 +50,27 @@ def test_over_confident_map_and_calibrated_map():
     s = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
     assert s.uece == 0.0
     assert s.calibration.counts[-1] == 150 and s.calibration.accuracy[-1] == 0.0
+
+
+def test_footprint_coverage_of_a_sparse_instance():
+    gt = toy_ground_truth()  # the sign: 12 cells (rows 15-16, columns 5-10)
+    layers = perfect_layers(gt)
+    cov = footprint_coverage(layers.instances, layers.counts, gt.window, gt, 2).to_dict()
+    assert cov == {
+        "landmarks": 1,
+        "median_footprint_cells": 12.0,
+        "median_observed_cells": 12.0,
+        "median_instance_cells": 12.0,
+        "median_best_iou": 1.0,
+        "matchable": 1,
+    }
+    layers.instances[15, 5:11] = 0  # half of the footprint without the instance
+    layers.instances[12, 0] = 1  # and one stray cell of the segment elsewhere
+    cov = footprint_coverage(layers.instances, layers.counts, gt.window, gt, 2).to_dict()
+    assert cov["median_instance_cells"] == 6.0
+    assert cov["median_best_iou"] == pytest.approx(6 / 13, abs=1e-4) and cov["matchable"] == 0
+    layers.counts[15:17, 5:11] = 0  # footprint never observed: not counted
+    assert (
+        footprint_coverage(layers.instances, layers.counts, gt.window, gt, 2).to_dict()["landmarks"]
+        == 0
+    )

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 from uplam.config.models import UplamConfig
 from uplam.data.frame import Frame
 from uplam.demo.variants import shared_variants, variant_configs
+from uplam.evaluation.instances import footprint_coverage
 from uplam.evaluation.map_scores import MapScores, evaluate_map
 from uplam.evaluation.perception import PerceptionEvaluator, PerceptionScores
 from uplam.geometry.poses import compose_se2, se2_from_se3
@@ -97,9 +98,11 @@ class DemoResult:
     """Everything a demo run computed.
 
     config: the resolved configuration; mapping: key of :data:`METHODS` -> scores;
-    perception: pixel scores of the mapping drive's perception; runs: variant -> one run per
-    seed (shared variants hold the same objects); shared: variant -> the variant whose runs
-    it reuses (itself when run on its own); timings: stage -> wall seconds.
+    perception: pixel scores of the mapping drive's perception; instance_coverage: per thing
+    class, how the evidential map's instance layer covers the ground-truth footprints; runs:
+    variant -> one run per seed (shared variants hold the same objects); shared: variant ->
+    the variant whose runs it reuses (itself when run on its own); timings: stage -> wall
+    seconds.
     """
 
     config: UplamConfig
@@ -113,6 +116,7 @@ class DemoResult:
     localization_poses: np.ndarray
     particle_snapshots: dict[int, np.ndarray]
     replay_max_deviation: float
+    instance_coverage: dict[str, dict[str, object]] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
 
@@ -180,8 +184,16 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
     stop = _timed(timings, "mapping_metrics_s")
     gt = mapping_drive.gt_map
     mapping: dict[str, MapScores] = {}
+    coverage: dict[str, dict[str, object]] = {}
     for key, method in tqdm(METHODS.items(), desc="evaluate maps", unit="map", disable=bar):
         layers = panoptic_map.layers(method, probabilities=False)
+        if key == "evidential":
+            coverage = {
+                taxonomy.names[k]: footprint_coverage(
+                    layers.instances, layers.counts, layers.window, gt, k
+                ).to_dict()
+                for k in taxonomy.thing_ids
+            }
         mapping[key] = evaluate_map(
             layers,
             layers.window,
@@ -246,6 +258,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
         localization_poses=loc_poses,
         particle_snapshots=snapshots,
         replay_max_deviation=deviation,
+        instance_coverage=coverage,
         timings=timings,
         counts={
             "mapping_frames": len(mapping_drive),

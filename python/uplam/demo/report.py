@@ -92,6 +92,7 @@ def build_details(result: DemoResult) -> dict[str, Any]:
         "counts": result.counts,
         "mapping_full": {k: v.to_dict() for k, v in result.mapping.items()},
         "perception": result.perception.to_dict(),
+        "instance_footprint_coverage": result.instance_coverage,
         "shared_runs": {k: v for k, v in result.shared.items() if k != v},
         "localization_per_seed": per_seed,
         "particle_replay_max_deviation": result.replay_max_deviation,
