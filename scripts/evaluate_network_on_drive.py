@@ -49,7 +49,13 @@ class PanopticAccumulator:
             out[int(i)] = int(vals[np.argmax(counts)])
         return out
 
-    def update(self, pred_inst, pred_cls, gt_inst, gt_cls) -> None:
+    def update(
+        self,
+        pred_inst: np.ndarray,
+        pred_cls: np.ndarray,
+        gt_inst: np.ndarray,
+        gt_cls: np.ndarray,
+    ) -> None:
         pq = panoptic_quality(
             pred_inst,
             self._class_of(pred_inst, pred_cls),

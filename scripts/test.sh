@@ -17,8 +17,8 @@ if cargo clippy --version >/dev/null 2>&1; then
 fi
 cargo test --workspace --locked
 
-"$VENV/bin/ruff" check python tests benches
-"$VENV/bin/ruff" format --check python tests benches
+"$VENV/bin/ruff" check python tests benches scripts
+"$VENV/bin/ruff" format --check python tests benches scripts
 
 set +e
 "$VENV/bin/python" -m pytest "$@"
