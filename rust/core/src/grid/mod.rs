@@ -12,6 +12,7 @@
 pub mod aggregate;
 pub mod fastmath;
 mod hash;
+mod integrate;
 mod panoptic;
 pub mod quantize;
 pub mod record;

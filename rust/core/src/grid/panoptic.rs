@@ -5,10 +5,11 @@
 //! evaluated as `((r0 * px + r1 * py) + r2 * pz) + t` in float64 (the NumPy references use
 //! the same order, so cell assignment is reproducible bit for bit).
 //!
-//! Integration of one frame: (1) in parallel, every point's tile and cell, or "invalid";
-//! (2) a counting sort of the points by tile; (3) in parallel over tiles (each tile is owned by
-//! one task, so no locks), every point updates its cell's record: evidence and log-odds sums
-//! (fixed point, see [`super::quantize`]), count, latest measurement, landmark id.
+//! Integration of one frame ([`super::integrate`]): (1) in parallel, every point's tile and
+//! cell, or "invalid", and the runs of consecutive points in one tile; (2) a counting sort of
+//! the runs by tile; (3) in parallel over tiles (each tile is owned by one task, so no locks),
+//! every point updates its cell's record: evidence and log-odds sums (fixed point, see
+//! [`super::quantize`]), count, latest measurement, landmark id.
 //!
 //! A frame is applied all or nothing with respect to errors: bad arguments are reported before
 //! any cell changes. Bad values inside the arrays (non-finite coordinates, alpha < 1, softmax
@@ -18,13 +19,10 @@ use nalgebra::IsometryMatrix3;
 use rayon::prelude::*;
 
 use super::aggregate::{cell_output, Aggregator};
-use super::fastmath::{floor_to_i64, logit_in_place, round_to_i64};
 use super::hash::FxHashMap;
-use super::quantize::{
-    clamp_alpha, log_odds, quantize_evidence, quantize_log_odds, ALPHA_MAX, LOG_ODDS_SCALE,
-    MAX_CELL_COUNT, Q_MIN,
-};
-use super::record::{replaces, Fixed, Layout, RecordShape};
+use super::integrate::{integrate_tile, locate, Frame, INVALID};
+use super::quantize::{log_odds, quantize_evidence, quantize_log_odds, ALPHA_MAX, MAX_CELL_COUNT};
+use super::record::{replaces, Layout, RecordShape};
 use super::tile::Tile;
 use crate::error::{CoreError, Result};
 use crate::geometry::check_resolution;
@@ -37,9 +35,6 @@ pub const MAX_CLASSES: usize = 254;
 pub const MAX_TILE_SIZE: usize = 4096;
 /// Largest dense window (cells) one export may allocate.
 pub const MAX_WINDOW_CELLS: usize = 1 << 30;
-
-const INVALID: u32 = u32::MAX;
-const PARALLEL_MIN_POINTS: usize = 4096;
 
 /// Grid geometry and class count.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -159,41 +154,6 @@ pub struct RawCells {
     pub latest_timestamp: Vec<f64>,
     /// (M,) landmark id, 0 = none.
     pub instances: Vec<i32>,
-}
-
-#[derive(Clone, Copy)]
-struct PointKey {
-    tx: i64,
-    ty: i64,
-    local: u32,
-}
-
-/// Floor division of cell indices by the tile edge (a shift for powers of two).
-#[derive(Clone, Copy)]
-struct TileDiv {
-    t: i64,
-    shift: Option<u32>,
-}
-
-impl TileDiv {
-    fn new(tile_size: usize) -> Self {
-        let t = tile_size as i64;
-        TileDiv {
-            t,
-            shift: tile_size
-                .is_power_of_two()
-                .then(|| tile_size.trailing_zeros()),
-        }
-    }
-
-    /// (tile, offset in the tile) of a cell index.
-    #[inline]
-    fn split(&self, i: i64) -> (i64, i64) {
-        match self.shift {
-            Some(s) => (i >> s, i & (self.t - 1)),
-            None => (i.div_euclid(self.t), i.rem_euclid(self.t)),
-        }
-    }
 }
 
 /// The grid. Cloning copies every tile.
@@ -346,71 +306,18 @@ impl PanopticGrid {
         if n == 0 {
             return Ok(IntegrateStats::default());
         }
-        let k = self.params.num_classes;
-        let div = TileDiv::new(self.params.tile_size);
-        let t = self.params.tile_size as i64;
-        let res = self.params.resolution;
-        let m = input.pose_world_lidar.to_homogeneous();
-        let rows = [
-            [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)]],
-            [m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)]],
-        ];
+        // (1) cells and runs of consecutive points in one tile
+        let located = locate(&self.params, input, n);
+        let invalid = located.invalid;
 
-        // (1) tile and cell of every point
-        let key_of = |i: usize| -> PointKey {
-            let bad = PointKey {
-                tx: 0,
-                ty: 0,
-                local: INVALID,
-            };
-            let p = &input.points[3 * i..3 * i + 3];
-            let a = &input.alpha[k * i..k * (i + 1)];
-            let q = &input.softmax[k * i..k * (i + 1)];
-            if !p.iter().all(|v| v.is_finite())
-                || !a.iter().all(|v| v.is_finite() && *v >= 1.0)
-                || !q.iter().all(|v| (0.0..=1.0).contains(v))
-            {
-                return bad;
-            }
-            let (px, py, pz) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-            let x = ((rows[0][0] * px + rows[0][1] * py) + rows[0][2] * pz) + rows[0][3];
-            let y = ((rows[1][0] * px + rows[1][1] * py) + rows[1][2] * pz) + rows[1][3];
-            match (floor_to_i64(x / res), floor_to_i64(y / res)) {
-                (Some(ix), Some(iy)) => {
-                    let (tx, lx) = div.split(ix);
-                    let (ty, ly) = div.split(iy);
-                    PointKey {
-                        tx,
-                        ty,
-                        local: (ly * t + lx) as u32,
-                    }
-                }
-                _ => bad,
-            }
-        };
-        let keys: Vec<PointKey> = if n >= PARALLEL_MIN_POINTS {
-            (0..n)
-                .into_par_iter()
-                .with_min_len(1024)
-                .map(key_of)
-                .collect()
-        } else {
-            (0..n).map(key_of).collect()
-        };
-
-        // (2) counting sort by tile
-        let mut group_of = vec![INVALID; n];
+        // (2) runs grouped by tile (a counting sort, stable: input order within a tile)
+        let mut group_of = Vec::with_capacity(located.runs.len());
         let mut group_tiles: Vec<(i64, i64)> = Vec::new();
         let mut group_lookup: FxHashMap<(i64, i64), u32> = FxHashMap::default();
         let mut group_sizes: Vec<u32> = Vec::new();
-        let mut invalid = 0u64;
         let mut last: Option<((i64, i64), u32)> = None;
-        for (i, key) in keys.iter().enumerate() {
-            if key.local == INVALID {
-                invalid += 1;
-                continue;
-            }
-            let tk = (key.tx, key.ty);
+        for run in &located.runs {
+            let tk = (run.tx, run.ty);
             let g = match last {
                 Some((lk, lg)) if lk == tk => lg,
                 _ => {
@@ -424,7 +331,7 @@ impl PanopticGrid {
                     g
                 }
             };
-            group_of[i] = g;
+            group_of.push(g);
             group_sizes[g as usize] += 1;
         }
         if group_tiles.is_empty() {
@@ -439,13 +346,11 @@ impl PanopticGrid {
             offsets.push(offsets.last().copied().unwrap_or(0) + *s as usize);
         }
         let mut cursor = offsets[..group_sizes.len()].to_vec();
-        let mut order = vec![0u32; offsets[group_sizes.len()]];
-        for (i, &g) in group_of.iter().enumerate() {
-            if g != INVALID {
-                let c = &mut cursor[g as usize];
-                order[*c] = i as u32;
-                *c += 1;
-            }
+        let mut order = vec![(0u32, 0u32); located.runs.len()];
+        for (run, &g) in located.runs.iter().zip(&group_of) {
+            let c = &mut cursor[g as usize];
+            order[*c] = (run.start, run.len);
+            *c += 1;
         }
 
         let ts_index = self.register_timestamp(input.timestamp)?;
@@ -460,11 +365,15 @@ impl PanopticGrid {
 
         // (3) update the cells, one task per tile
         let layout = self.layout;
-        let timestamps = &self.timestamps;
-        let keys = &keys;
+        let frame = Frame {
+            input,
+            locals: &located.locals,
+            ts_index,
+            timestamps: &self.timestamps,
+        };
         let order = &order;
         let offsets = &offsets;
-        let work: Vec<(&mut Tile, &[u32])> = self
+        let work: Vec<(&mut Tile, &[(u32, u32)])> = self
             .tiles
             .iter_mut()
             .enumerate()
@@ -475,9 +384,7 @@ impl PanopticGrid {
             .collect();
         let stats = work
             .into_par_iter()
-            .map(|(tile, points)| {
-                integrate_tile(tile, &layout, points, keys, input, ts_index, timestamps)
-            })
+            .map(|(tile, runs)| integrate_tile(tile, &layout, runs, &frame))
             .reduce(IntegrateStats::default, IntegrateStats::add);
         Ok(IntegrateStats { invalid, ..stats })
     }
@@ -930,146 +837,6 @@ impl PanopticGrid {
         }
         Ok(grid)
     }
-}
-
-/// Points per batch of the tile update: the log-odds of a batch are computed in one
-/// vectorized loop, and its records are prefetched together (small enough to stay in L1).
-const BATCH: usize = 256;
-
-/// Ask the CPU to start loading `rec` into the cache (no effect on results).
-#[inline(always)]
-fn prefetch(rec: &[u64]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let first = rec.as_ptr();
-        let last = rec[rec.len() - 1..].as_ptr();
-        // SAFETY: SSE is part of the x86_64 baseline, and a prefetch never faults or
-        // changes memory; both pointers point into `rec`.
-        unsafe {
-            _mm_prefetch::<_MM_HINT_T0>(first.cast::<i8>());
-            _mm_prefetch::<_MM_HINT_T0>(last.cast::<i8>());
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        std::hint::black_box(rec.first());
-    }
-}
-
-/// [`integrate_tile_with`] with the record shape fixed at compile time for K <= 8.
-fn integrate_tile(
-    tile: &mut Tile,
-    layout: &Layout,
-    points: &[u32],
-    keys: &[PointKey],
-    input: &FrameInput<'_>,
-    ts_index: u32,
-    timestamps: &[f64],
-) -> IntegrateStats {
-    macro_rules! fixed {
-        ($($k:literal => $w:literal),*) => {
-            match layout.k {
-                $($k => {
-                    if let Some(shape) = Fixed::<$k, $w>::of(*layout) {
-                        return integrate_tile_with(
-                            tile, shape, points, keys, input, ts_index, timestamps,
-                        );
-                    }
-                })*
-                _ => {}
-            }
-        };
-    }
-    fixed!(1 => 4, 2 => 6, 3 => 9, 4 => 11, 5 => 14, 6 => 16, 7 => 19, 8 => 21);
-    integrate_tile_with(tile, *layout, points, keys, input, ts_index, timestamps)
-}
-
-/// The update of one tile by its points of the frame (runs in parallel across tiles).
-///
-/// Points are taken in batches of [`BATCH`]: their log-odds are computed together (a
-/// vectorizable loop), their records are found (or created) and prefetched, then each point
-/// updates its cell's record in input order.
-fn integrate_tile_with<S: RecordShape>(
-    tile: &mut Tile,
-    shape: S,
-    points: &[u32],
-    keys: &[PointKey],
-    input: &FrameInput<'_>,
-    ts_index: u32,
-    timestamps: &[f64],
-) -> IntegrateStats {
-    let k = shape.k();
-    let w = shape.words();
-    let ts = timestamps[ts_index as usize];
-    let mut new_alpha = vec![0.0f32; k];
-    let mut old_alpha = vec![0.0f32; k];
-    let mut lo = vec![0.0f64; BATCH * k];
-    let mut slots = [0u32; BATCH];
-    let mut stats = IntegrateStats::default();
-    for batch in points.chunks(BATCH) {
-        let lo = &mut lo[..batch.len() * k];
-        for (dst, &i) in lo.chunks_exact_mut(k).zip(batch) {
-            let i = i as usize;
-            for (d, &q) in dst.iter_mut().zip(&input.softmax[k * i..k * (i + 1)]) {
-                *d = f64::from(q);
-            }
-        }
-        logit_in_place(lo, Q_MIN);
-        for (s, &i) in slots.iter_mut().zip(batch) {
-            let (slot, new) = tile.slot_or_insert(shape, keys[i as usize].local as usize);
-            stats.new_cells += u64::from(new);
-            prefetch(tile.record(shape, slot));
-            *s = slot as u32;
-        }
-        for ((l, &i), &slot) in lo.chunks_exact(k).zip(batch).zip(slots.iter()) {
-            let i = i as usize;
-            let a = &input.alpha[k * i..k * (i + 1)];
-            let rec = &mut tile.record_mut(shape, slot as usize)[..w];
-            let count = shape.count(rec);
-            if count >= MAX_CELL_COUNT {
-                stats.saturated += 1;
-                continue;
-            }
-            let mut s_new = 0.0f64;
-            for c in 0..k {
-                let ac = clamp_alpha(a[c]);
-                s_new += f64::from(ac);
-                shape.add_evidence(rec, c, quantize_evidence(ac));
-                shape.add_log_odds(rec, c, round_to_i64(l[c] * LOG_ODDS_SCALE));
-            }
-            let old_index = shape.latest_index(rec);
-            // a record with count 0 has never been written: this is its first measurement
-            let replace = count == 0 || {
-                let old_ts = timestamps[old_index as usize];
-                if ts != old_ts {
-                    ts > old_ts
-                } else {
-                    for c in 0..k {
-                        new_alpha[c] = clamp_alpha(a[c]);
-                        old_alpha[c] = shape.latest_alpha(rec, c);
-                    }
-                    let s_old = shape.latest_strength(rec);
-                    replaces(ts, &new_alpha, s_new, old_ts, &old_alpha, s_old)
-                }
-            };
-            if replace {
-                for (c, &ac) in a.iter().enumerate() {
-                    shape.set_latest_alpha(rec, c, clamp_alpha(ac));
-                }
-                shape.set_meta(rec, count + 1, ts_index);
-            } else {
-                shape.set_meta(rec, count + 1, old_index);
-            }
-            if let Some(inst) = input.instances {
-                if inst[i] > 0 {
-                    tile.add_instance(keys[i].local as usize, inst[i]);
-                }
-            }
-            stats.integrated += 1;
-        }
-    }
-    stats
 }
 
 fn remap_id(remap: &[(i32, i32)], id: i32) -> i32 {

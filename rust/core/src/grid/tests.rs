@@ -461,3 +461,165 @@ proptest! {
         }
     }
 }
+
+/// A small deterministic generator (SplitMix64) for the large-frame test.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn unit(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// A scan-ordered frame of `n` points (rings by azimuth, as a spinning LiDAR delivers them)
+/// with about 1 % invalid values of every kind and a few landmark ids.
+fn scan_frame(n: usize, k: usize, seed: u64, timestamp: f64, yaw: f64) -> Frame {
+    let mut rng = SplitMix(seed);
+    let rings = 16;
+    let mut f = Frame {
+        points: Vec::with_capacity(3 * n),
+        alpha: Vec::with_capacity(k * n),
+        softmax: Vec::with_capacity(k * n),
+        instances: Vec::with_capacity(n),
+        timestamp,
+        pose: IsometryMatrix3::from_parts(
+            Translation3::new(3.7, -1.2, 0.4),
+            Rotation3::from_axis_angle(&Vector3::z_axis(), yaw),
+        ),
+    };
+    for i in 0..n {
+        let ring = (i * rings / n) as f64;
+        let r = 1.0 + 1.5 * ring + 0.05 * rng.unit();
+        let az = (i % (n / rings)) as f64 / (n / rings) as f64 * std::f64::consts::TAU;
+        f.points
+            .extend_from_slice(&[(r * az.cos()) as f32, (r * az.sin()) as f32, -1.5]);
+        let alpha: Vec<f32> = (0..k).map(|_| (1.0 + 20.0 * rng.unit()) as f32).collect();
+        f.softmax.extend(softmax_of(&alpha));
+        f.alpha.extend(alpha);
+        f.instances.push(if rng.unit() < 0.05 {
+            1 + (i % 7) as i32
+        } else {
+            0
+        });
+        let u = rng.unit();
+        if u < 0.01 {
+            let bad = (rng.unit() * 4.0) as usize;
+            match bad {
+                0 => f.points[3 * i] = f32::NAN,
+                1 => f.points[3 * i + 1] = f32::INFINITY,
+                2 => f.alpha[k * i + k - 1] = 0.5,
+                _ => f.softmax[k * i] = 1.5,
+            }
+        }
+    }
+    f
+}
+
+#[derive(Clone, Debug, Default)]
+struct RefCell {
+    ev: Vec<u64>,
+    lo: Vec<i64>,
+    count: u32,
+    latest_alpha: Vec<f32>,
+    latest_ts: f64,
+    instance: i32,
+}
+
+/// Point by point, the plainest possible integration (the definition the grid must equal).
+fn reference_raw(frames: &[Frame], res: f64, k: usize) -> RawCells {
+    let mut cells: std::collections::BTreeMap<(i64, i64), RefCell> = Default::default();
+    for f in frames {
+        let m = f.pose.to_homogeneous();
+        for i in 0..f.points.len() / 3 {
+            let p = &f.points[3 * i..3 * i + 3];
+            let a = &f.alpha[k * i..k * (i + 1)];
+            let q = &f.softmax[k * i..k * (i + 1)];
+            if !p.iter().all(|v| v.is_finite())
+                || !a.iter().all(|v| v.is_finite() && *v >= 1.0)
+                || !q.iter().all(|v| (0.0..=1.0).contains(v))
+            {
+                continue;
+            }
+            let (px, py, pz) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let x = ((m[(0, 0)] * px + m[(0, 1)] * py) + m[(0, 2)] * pz) + m[(0, 3)];
+            let y = ((m[(1, 0)] * px + m[(1, 1)] * py) + m[(1, 2)] * pz) + m[(1, 3)];
+            let key = ((y / res).floor() as i64, (x / res).floor() as i64);
+            let c = cells.entry(key).or_insert_with(|| RefCell {
+                ev: vec![0; k],
+                lo: vec![0; k],
+                ..RefCell::default()
+            });
+            let clamped: Vec<f32> = a
+                .iter()
+                .map(|&v| v.min(super::quantize::ALPHA_MAX))
+                .collect();
+            for j in 0..k {
+                c.ev[j] += quantize_evidence(clamped[j]);
+                c.lo[j] += quantize_log_odds(log_odds(q[j]));
+            }
+            let s_new: f64 = clamped.iter().map(|&v| f64::from(v)).sum();
+            let s_old: f64 = c.latest_alpha.iter().map(|&v| f64::from(v)).sum();
+            if c.count == 0
+                || super::record::replaces(
+                    f.timestamp,
+                    &clamped,
+                    s_new,
+                    c.latest_ts,
+                    &c.latest_alpha,
+                    s_old,
+                )
+            {
+                c.latest_alpha = clamped;
+                c.latest_ts = f.timestamp;
+            }
+            c.count += 1;
+            let id = f.instances[i];
+            if id > 0 && (c.instance == 0 || id < c.instance) {
+                c.instance = id;
+            }
+        }
+    }
+    let mut raw = RawCells::default();
+    for ((iy, ix), c) in cells {
+        raw.ix.push(ix);
+        raw.iy.push(iy);
+        raw.counts.push(c.count);
+        raw.evidence.extend(c.ev);
+        raw.log_odds.extend(c.lo);
+        raw.latest_alpha.extend(c.latest_alpha);
+        raw.latest_timestamp.push(c.latest_ts);
+        raw.instances.push(c.instance);
+    }
+    raw
+}
+
+#[test]
+fn large_frames_equal_the_point_by_point_definition() {
+    // frames of several location chunks and many batches per tile; equal timestamps in the
+    // first two frames exercise the "latest" tie-break; tile edges of a power of two and
+    // not; K with a compile-time record shape (3) and without (9)
+    for (k, tile) in [(3usize, 8usize), (9, 5)] {
+        let frames: Vec<Frame> = [(0u64, 1.0, 0.0), (1, 1.0, 0.3), (2, 2.0, -0.2)]
+            .iter()
+            .map(|&(seed, t, yaw)| scan_frame(20_000, k, seed, t, yaw))
+            .collect();
+        let params = GridParams::new(0.1, tile, k).unwrap();
+        let mut g = PanopticGrid::new(params);
+        let mut invalid = 0;
+        let mut integrated = 0;
+        for f in &frames {
+            let s = g.integrate(&f.input()).unwrap();
+            invalid += s.invalid;
+            integrated += s.integrated;
+        }
+        let want = reference_raw(&frames, 0.1, k);
+        assert_eq!(integrated, u64::from(want.counts.iter().sum::<u32>()));
+        assert_eq!(invalid + integrated, 60_000);
+        assert!(invalid > 300 && invalid < 1000, "{invalid}");
+        assert_eq!(g.raw(), want);
+    }
+}

@@ -1,0 +1,561 @@
+//! The hot loop of map building: locating a frame's points and updating the tiles' records.
+//!
+//! [`super::PanopticGrid::integrate`] runs three steps:
+//!
+//! 1. [`locate`], in parallel over chunks of the input: each point's tile and cell, or
+//!    "invalid". Consecutive valid points in one tile form a [`Run`]; a LiDAR scan delivers
+//!    points ring by ring, so a frame has a few thousand runs for 130,000 points.
+//! 2. Grouping (in the grid): runs, not points, are grouped by tile, one hash lookup per run.
+//! 3. [`integrate_tile`], in parallel over tiles (each tile owned by one task, no locks): the
+//!    tile's points in input order, in batches of [`BATCH`]. While one batch updates its
+//!    records, the next batch's records are found (or created) and prefetched and its
+//!    log-odds computed, so the cache misses of the records overlap with work.
+//!
+//! Input arrays are read in runs of consecutive points (no gather by a permutation), and
+//! every point updates its record once; the order of updates within a cell is the input
+//! order, as the fixed-point sums and the total order of "latest" make the result
+//! independent of it anyway.
+
+use super::fastmath::{floor_to_i64, logit_in_place, round_to_i64};
+use super::panoptic::{FrameInput, GridParams, IntegrateStats};
+use super::quantize::{clamp_alpha, quantize_evidence, LOG_ODDS_SCALE, MAX_CELL_COUNT, Q_MIN};
+use super::record::{replaces, Fixed, Layout, RecordShape};
+use super::tile::Tile;
+use rayon::prelude::*;
+
+/// Marks a point that updates no cell (non-finite or out-of-range values).
+pub(super) const INVALID: u32 = u32::MAX;
+/// Points per task of [`locate`]; smaller frames are located on the calling thread.
+const CHUNK: usize = 8192;
+/// Points per batch of the tile update (their records are prefetched together).
+pub(super) const BATCH: usize = 64;
+
+/// Evaluate `$body` with `$shape` bound to the compile-time [`Fixed`] shape of `$layout` for
+/// K <= 8 (unrolled, bounds-check-free loops), else to the run-time [`Layout`].
+macro_rules! with_shape {
+    ($layout:expr, $shape:ident => $body:expr) => {{
+        let layout: Layout = $layout;
+        macro_rules! arm {
+            ($k:literal, $w:literal) => {
+                match Fixed::<$k, $w>::of(layout) {
+                    Some($shape) => $body,
+                    None => {
+                        let $shape = layout;
+                        $body
+                    }
+                }
+            };
+        }
+        match layout.k {
+            1 => arm!(1, 4),
+            2 => arm!(2, 6),
+            3 => arm!(3, 9),
+            4 => arm!(4, 11),
+            5 => arm!(5, 14),
+            6 => arm!(6, 16),
+            7 => arm!(7, 19),
+            8 => arm!(8, 21),
+            _ => {
+                let $shape = layout;
+                $body
+            }
+        }
+    }};
+}
+
+/// Consecutive valid points `start .. start + len` of a frame, all in tile `(tx, ty)`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) struct Run {
+    pub tx: i64,
+    pub ty: i64,
+    pub start: u32,
+    pub len: u32,
+}
+
+/// Where a frame's points fall: the cell of each point inside its tile (`ly * T + lx`, or
+/// [`INVALID`]), the runs in input order, and the number of invalid points.
+pub(super) struct Located {
+    pub locals: Vec<u32>,
+    pub runs: Vec<Run>,
+    pub invalid: u64,
+}
+
+/// Floor division of cell indices by the tile edge (a shift for powers of two).
+#[derive(Clone, Copy)]
+struct TileDiv {
+    t: i64,
+    shift: Option<u32>,
+}
+
+impl TileDiv {
+    fn new(tile_size: usize) -> Self {
+        let t = tile_size as i64;
+        TileDiv {
+            t,
+            shift: tile_size
+                .is_power_of_two()
+                .then(|| tile_size.trailing_zeros()),
+        }
+    }
+
+    /// (tile, offset in the tile) of a cell index.
+    #[inline(always)]
+    fn split(&self, i: i64) -> (i64, i64) {
+        match self.shift {
+            Some(s) => (i >> s, i & (self.t - 1)),
+            None => (i.div_euclid(self.t), i.rem_euclid(self.t)),
+        }
+    }
+}
+
+/// LiDAR -> world x, y and the cell of a point.
+#[derive(Clone, Copy)]
+struct Locator {
+    rows: [[f64; 4]; 2],
+    res: f64,
+    div: TileDiv,
+}
+
+impl Locator {
+    /// (tx, ty, local) of a point, or None for non-finite / out-of-range values.
+    #[inline(always)]
+    fn cell(&self, p: &[f32], alpha: &[f32], softmax: &[f32]) -> Option<(i64, i64, u32)> {
+        // non-short-circuit tests: one branch per point instead of one per value
+        let ok = p.iter().fold(true, |acc, v| acc & v.is_finite())
+            & alpha
+                .iter()
+                .fold(true, |acc, &v| acc & (1.0..=f32::MAX).contains(&v))
+            & softmax
+                .iter()
+                .fold(true, |acc, &v| acc & (0.0..=1.0).contains(&v));
+        if !ok {
+            return None;
+        }
+        let [r0, r1] = &self.rows;
+        let (px, py, pz) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let x = ((r0[0] * px + r0[1] * py) + r0[2] * pz) + r0[3];
+        let y = ((r1[0] * px + r1[1] * py) + r1[2] * pz) + r1[3];
+        let ix = floor_to_i64(x / self.res)?;
+        let iy = floor_to_i64(y / self.res)?;
+        let (tx, lx) = self.div.split(ix);
+        let (ty, ly) = self.div.split(iy);
+        Some((tx, ty, (ly * self.div.t + lx) as u32))
+    }
+
+    /// Locate points `first .. first + out.len()`: their cells into `out`, their runs into
+    /// `runs`; returns the number of invalid points.
+    fn chunk<S: RecordShape>(
+        &self,
+        shape: S,
+        input: &FrameInput<'_>,
+        first: usize,
+        out: &mut [u32],
+        runs: &mut Vec<Run>,
+    ) -> u64 {
+        let k = shape.k();
+        let end = first + out.len();
+        let points = input.points[3 * first..3 * end].chunks_exact(3);
+        let alpha = input.alpha[k * first..k * end].chunks_exact(k);
+        let softmax = input.softmax[k * first..k * end].chunks_exact(k);
+        let mut invalid = 0u64;
+        let mut open = false;
+        for (j, ((o, p), (a, q))) in out
+            .iter_mut()
+            .zip(points)
+            .zip(alpha.zip(softmax))
+            .enumerate()
+        {
+            let Some((tx, ty, local)) = self.cell(p, a, q) else {
+                *o = INVALID;
+                invalid += 1;
+                open = false;
+                continue;
+            };
+            *o = local;
+            match runs.last_mut() {
+                Some(r) if open && r.tx == tx && r.ty == ty => r.len += 1,
+                _ => {
+                    runs.push(Run {
+                        tx,
+                        ty,
+                        start: (first + j) as u32,
+                        len: 1,
+                    });
+                    open = true;
+                }
+            }
+        }
+        invalid
+    }
+}
+
+/// Step 1: the cells and runs of a frame's `n` points (`n < 2^32 - 1`, checked by the grid).
+pub(super) fn locate(params: &GridParams, input: &FrameInput<'_>, n: usize) -> Located {
+    let m = input.pose_world_lidar.to_homogeneous();
+    let loc = Locator {
+        rows: [
+            [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)]],
+            [m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)]],
+        ],
+        res: params.resolution,
+        div: TileDiv::new(params.tile_size),
+    };
+    let layout = Layout::new(params.num_classes);
+    let mut locals = vec![INVALID; n];
+    if n <= CHUNK {
+        let mut runs = Vec::new();
+        let invalid =
+            with_shape!(layout, shape => loc.chunk(shape, input, 0, &mut locals, &mut runs));
+        return Located {
+            locals,
+            runs,
+            invalid,
+        };
+    }
+    let parts: Vec<(Vec<Run>, u64)> = locals
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .map(|(c, out)| {
+            let mut runs = Vec::new();
+            let invalid =
+                with_shape!(layout, shape => loc.chunk(shape, input, c * CHUNK, out, &mut runs));
+            (runs, invalid)
+        })
+        .collect();
+    let mut runs: Vec<Run> = Vec::with_capacity(parts.iter().map(|p| p.0.len()).sum());
+    let mut invalid = 0;
+    for (part, bad) in parts {
+        invalid += bad;
+        for r in part {
+            // a run cut by a chunk boundary continues
+            match runs.last_mut() {
+                Some(last)
+                    if last.tx == r.tx && last.ty == r.ty && last.start + last.len == r.start =>
+                {
+                    last.len += r.len
+                }
+                _ => runs.push(r),
+            }
+        }
+    }
+    Located {
+        locals,
+        runs,
+        invalid,
+    }
+}
+
+/// The tile's points: the runs `(start, len)` flattened, in order.
+struct TilePoints<'a> {
+    runs: std::slice::Iter<'a, (u32, u32)>,
+    next: u32,
+    end: u32,
+}
+
+impl<'a> TilePoints<'a> {
+    fn new(runs: &'a [(u32, u32)]) -> Self {
+        TilePoints {
+            runs: runs.iter(),
+            next: 0,
+            end: 0,
+        }
+    }
+
+    /// Fill `idx` with the next points; returns how many (0 at the end).
+    #[inline]
+    fn fill(&mut self, idx: &mut [u32; BATCH]) -> usize {
+        let mut len = 0;
+        while len < BATCH {
+            if self.next == self.end {
+                match self.runs.next() {
+                    Some(&(s, l)) => {
+                        self.next = s;
+                        self.end = s + l;
+                    }
+                    None => break,
+                }
+                continue;
+            }
+            let take = ((self.end - self.next) as usize).min(BATCH - len);
+            for (d, i) in idx[len..len + take].iter_mut().zip(self.next..) {
+                *d = i;
+            }
+            len += take;
+            self.next += take as u32;
+        }
+        len
+    }
+}
+
+/// Ask the CPU to start loading every cache line of `rec` (no effect on results).
+#[inline(always)]
+fn prefetch(rec: &[u64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // one word per 64-byte line, and the last word (a record may straddle a line more)
+        for w in rec.iter().step_by(8).chain(rec.last()) {
+            // SAFETY: SSE is part of the x86_64 baseline, and a prefetch never faults or
+            // changes memory; the pointer points into `rec`.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(std::ptr::from_ref(w).cast::<i8>()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        std::hint::black_box(rec.first());
+    }
+}
+
+/// Prefetch the rows `idx` of a row-major `(N, k)` array, each cache line once.
+#[inline(always)]
+fn prefetch_rows(values: &[f32], k: usize, idx: &[u32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let mut last_line = usize::MAX;
+        for &i in idx {
+            let row = &values[k * i as usize..k * (i as usize + 1)];
+            for v in row.first().into_iter().chain(row.last()) {
+                let ptr = std::ptr::from_ref(v);
+                let line = ptr as usize / 64;
+                if line != last_line {
+                    last_line = line;
+                    // SAFETY: as in `prefetch`; the pointer points into `values`.
+                    unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr.cast::<i8>()) };
+                }
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        std::hint::black_box((values.first(), k, idx.first()));
+    }
+}
+
+/// One batch of a tile's points: input rows, record slots, log-odds of the softmax.
+struct Batch {
+    idx: [u32; BATCH],
+    slots: [u32; BATCH],
+    len: usize,
+    lo: Vec<f64>,
+}
+
+impl Batch {
+    fn new(k: usize) -> Self {
+        Batch {
+            idx: [0; BATCH],
+            slots: [0; BATCH],
+            len: 0,
+            lo: vec![0.0; BATCH * k],
+        }
+    }
+}
+
+/// The frame-wide values every tile task reads.
+pub(super) struct Frame<'a, 'b> {
+    pub input: &'a FrameInput<'b>,
+    pub locals: &'a [u32],
+    pub ts_index: u32,
+    pub timestamps: &'a [f64],
+}
+
+/// Step 3 for one tile: [`integrate_tile_with`] with the record shape fixed at compile time
+/// for K <= 8.
+pub(super) fn integrate_tile(
+    tile: &mut Tile,
+    layout: &Layout,
+    runs: &[(u32, u32)],
+    frame: &Frame<'_, '_>,
+) -> IntegrateStats {
+    with_shape!(*layout, shape => integrate_tile_with(tile, shape, runs, frame))
+}
+
+/// Find (or create) the records of `batch`, prefetch them, and compute its log-odds.
+#[inline(always)]
+fn prepare<S: RecordShape>(
+    tile: &mut Tile,
+    shape: S,
+    batch: &mut Batch,
+    frame: &Frame<'_, '_>,
+    stats: &mut IntegrateStats,
+) {
+    let k = shape.k();
+    let idx = &batch.idx[..batch.len];
+    for (s, &i) in batch.slots.iter_mut().zip(idx) {
+        let (slot, new) = tile.slot_or_insert(shape, frame.locals[i as usize] as usize);
+        stats.new_cells += u64::from(new);
+        prefetch(tile.record(shape, slot));
+        *s = slot as u32;
+    }
+    let lo = &mut batch.lo[..batch.len * k];
+    let softmax = frame.input.softmax;
+    for (dst, &i) in lo.chunks_exact_mut(k).zip(idx) {
+        let i = i as usize;
+        for (d, &q) in dst.iter_mut().zip(&softmax[k * i..k * (i + 1)]) {
+            *d = f64::from(q);
+        }
+    }
+    logit_in_place(lo, Q_MIN);
+}
+
+/// Every point of `batch` updates its record, in input order.
+#[inline(always)]
+fn update<S: RecordShape>(
+    tile: &mut Tile,
+    shape: S,
+    batch: &Batch,
+    frame: &Frame<'_, '_>,
+    scratch: &mut [f32],
+    stats: &mut IntegrateStats,
+) {
+    let k = shape.k();
+    let w = shape.words();
+    let ts = frame.timestamps[frame.ts_index as usize];
+    let (new_alpha, old_alpha) = scratch.split_at_mut(k);
+    let alpha = frame.input.alpha;
+    let idx = &batch.idx[..batch.len];
+    for ((l, &i), &slot) in batch.lo.chunks_exact(k).zip(idx).zip(&batch.slots) {
+        let i = i as usize;
+        let a = &alpha[k * i..k * (i + 1)];
+        let rec = &mut tile.record_mut(shape, slot as usize)[..w];
+        let count = shape.count(rec);
+        if count >= MAX_CELL_COUNT {
+            stats.saturated += 1;
+            continue;
+        }
+        let mut s_new = 0.0f64;
+        for c in 0..k {
+            let ac = clamp_alpha(a[c]);
+            new_alpha[c] = ac;
+            s_new += f64::from(ac);
+            shape.add_evidence(rec, c, quantize_evidence(ac));
+            shape.add_log_odds(rec, c, round_to_i64(l[c] * LOG_ODDS_SCALE));
+        }
+        let old_index = shape.latest_index(rec);
+        // a record with count 0 has never been written: this is its first measurement
+        let replace = count == 0 || {
+            let old_ts = frame.timestamps[old_index as usize];
+            if ts != old_ts {
+                ts > old_ts
+            } else {
+                for (c, o) in old_alpha.iter_mut().enumerate() {
+                    *o = shape.latest_alpha(rec, c);
+                }
+                let s_old = shape.latest_strength(rec);
+                replaces(ts, new_alpha, s_new, old_ts, old_alpha, s_old)
+            }
+        };
+        if replace {
+            for (c, &ac) in new_alpha.iter().enumerate() {
+                shape.set_latest_alpha(rec, c, ac);
+            }
+            shape.set_meta(rec, count + 1, frame.ts_index);
+        } else {
+            shape.set_meta(rec, count + 1, old_index);
+        }
+        if let Some(inst) = frame.input.instances {
+            if inst[i] > 0 {
+                tile.add_instance(frame.locals[i] as usize, inst[i]);
+            }
+        }
+        stats.integrated += 1;
+    }
+}
+
+/// The update of one tile by its points of the frame (runs in parallel across tiles).
+fn integrate_tile_with<S: RecordShape>(
+    tile: &mut Tile,
+    shape: S,
+    runs: &[(u32, u32)],
+    frame: &Frame<'_, '_>,
+) -> IntegrateStats {
+    let k = shape.k();
+    let mut stats = IntegrateStats::default();
+    let mut scratch = vec![0.0f32; 2 * k];
+    let mut points = TilePoints::new(runs);
+    // three batches in flight: `cur` updates its records, `next` has its records prefetched
+    // and its log-odds computed, `ahead` has its input rows prefetched
+    let mut cur = Batch::new(k);
+    let mut next = Batch::new(k);
+    let mut ahead = Batch::new(k);
+    let fetch = |points: &mut TilePoints<'_>, b: &mut Batch| {
+        b.len = points.fill(&mut b.idx);
+        prefetch_rows(frame.input.softmax, k, &b.idx[..b.len]);
+        prefetch_rows(frame.input.alpha, k, &b.idx[..b.len]);
+    };
+    fetch(&mut points, &mut cur);
+    prepare(tile, shape, &mut cur, frame, &mut stats);
+    fetch(&mut points, &mut next);
+    while cur.len > 0 {
+        fetch(&mut points, &mut ahead);
+        if next.len > 0 {
+            prepare(tile, shape, &mut next, frame, &mut stats);
+        }
+        update(tile, shape, &cur, frame, &mut scratch, &mut stats);
+        std::mem::swap(&mut cur, &mut next);
+        std::mem::swap(&mut next, &mut ahead);
+    }
+    stats
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tile_points_flatten_runs_in_order() {
+        let runs = [(3u32, 2u32), (10, 70), (100, 1)];
+        let mut pts = TilePoints::new(&runs);
+        let mut idx = [0u32; BATCH];
+        let mut all = Vec::new();
+        loop {
+            let n = pts.fill(&mut idx);
+            if n == 0 {
+                break;
+            }
+            assert!(n == BATCH || all.len() + n == 73);
+            all.extend_from_slice(&idx[..n]);
+        }
+        let want: Vec<u32> = (3..5).chain(10..80).chain(100..101).collect();
+        assert_eq!(all, want);
+    }
+
+    #[test]
+    fn runs_cover_valid_points_and_merge_across_chunks() {
+        let params = GridParams::new(1.0, 4, 1).unwrap_or_else(|e| panic!("{e}"));
+        // 3 * CHUNK points on a line: x = i / CHUNK m (tiles 0.. by x), one NaN
+        let n = 3 * CHUNK;
+        let mut points = Vec::with_capacity(3 * n);
+        for i in 0..n {
+            points.extend_from_slice(&[(i / 100) as f32, 0.5, 0.0]);
+        }
+        points[3 * 150] = f32::NAN;
+        let alpha = vec![2.0f32; n];
+        let softmax = vec![1.0f32; n];
+        let input = FrameInput {
+            points: &points,
+            pose_world_lidar: nalgebra::IsometryMatrix3::identity(),
+            alpha: &alpha,
+            softmax: &softmax,
+            instances: None,
+            timestamp: 0.0,
+        };
+        let loc = locate(&params, &input, n);
+        assert_eq!(loc.invalid, 1);
+        assert_eq!(loc.locals[150], INVALID);
+        // tile tx holds x in [4 tx, 4 tx + 4): points 400 tx .. 400 (tx + 1)
+        let mut covered = vec![false; n];
+        for r in &loc.runs {
+            for i in r.start..r.start + r.len {
+                let i = i as usize;
+                assert!(!covered[i]);
+                covered[i] = true;
+                assert_eq!(r.tx, (i / 400) as i64);
+                assert_eq!(loc.locals[i], ((i / 100) % 4) as u32);
+            }
+        }
+        assert_eq!(covered.iter().filter(|&&c| !c).count(), 1);
+        // one run per tile, plus one for the NaN split; none cut at the chunk boundaries
+        assert_eq!(loc.runs.len(), n.div_ceil(400) + 1);
+    }
+}
