@@ -80,6 +80,15 @@ pub fn round_to_i64(x: f64) -> i64 {
     (x + 0.5f64.copysign(x)) as i64
 }
 
+/// `x` truncated toward zero as an integer (`x as i64`) for finite `|x| < 2^51`, written
+/// with operations that vectorize: `trunc`, then adding `1.5 * 2^52` puts the integer in the
+/// low mantissa bits (exact, as every integer of that binade is a float64).
+#[inline(always)]
+pub fn trunc_to_i64_small(x: f64) -> i64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
+    ((x.trunc() + MAGIC).to_bits() as i64).wrapping_sub(MAGIC.to_bits() as i64)
+}
+
 /// `floor(x)` as an integer for finite |x| < 2^62, else None.
 #[inline]
 pub fn floor_to_i64(x: f64) -> Option<i64> {
@@ -134,7 +143,34 @@ mod tests {
         logit_slice(&mut batch.clone(), 1e-7);
     }
 
+    #[test]
+    fn small_truncation_equals_the_cast() {
+        let edges = [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.5,
+            -2.5,
+            1e15 + 0.5,
+            -1e15 - 0.5,
+        ];
+        for x in edges
+            .into_iter()
+            .chain([2f64.powi(51) - 1.0, -(2f64.powi(51) - 1.0)])
+        {
+            assert_eq!(trunc_to_i64_small(x), x as i64, "{x}");
+        }
+    }
+
     proptest! {
+        #[test]
+        fn small_truncation_equals_cast(x in -2.2e15f64..2.2e15) {
+            prop_assert_eq!(trunc_to_i64_small(x), x as i64);
+        }
+
         #[test]
         fn floor_equals_std(x in -1e15f64..1e15) {
             prop_assert_eq!(floor_to_i64(x), Some(x.floor() as i64));

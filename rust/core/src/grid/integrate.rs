@@ -9,16 +9,17 @@
 //! 3. [`integrate_tile`], in parallel over tiles (each tile owned by one task, no locks): the
 //!    tile's points in input order, in batches of [`BATCH`]. While one batch updates its
 //!    records, the next batch's records are found (or created) and prefetched and its
-//!    log-odds computed, so the cache misses of the records overlap with work.
+//!    contributions (evidence and log-odds quanta) computed in vectorized loops, so the
+//!    cache misses of the records overlap with work.
 //!
 //! Input arrays are read in runs of consecutive points (no gather by a permutation), and
 //! every point updates its record once; the order of updates within a cell is the input
 //! order, as the fixed-point sums and the total order of "latest" make the result
 //! independent of it anyway.
 
-use super::fastmath::{floor_to_i64, logit_in_place, round_to_i64};
+use super::fastmath::floor_to_i64;
 use super::panoptic::{FrameInput, GridParams, IntegrateStats};
-use super::quantize::{clamp_alpha, quantize_evidence, LOG_ODDS_SCALE, MAX_CELL_COUNT, Q_MIN};
+use super::quantize::{quantize_batch, MAX_CELL_COUNT};
 use super::record::{replaces, Fixed, Layout, RecordShape};
 use super::tile::Tile;
 use rayon::prelude::*;
@@ -306,38 +307,35 @@ fn prefetch(rec: &[u64]) {
     }
 }
 
-/// Prefetch the rows `idx` of a row-major `(N, k)` array, each cache line once.
+/// Prefetch row `i` of a row-major `(N, k)` array (its first and last value's lines).
 #[inline(always)]
-fn prefetch_rows(values: &[f32], k: usize, idx: &[u32]) {
+fn prefetch_row(values: &[f32], k: usize, i: usize) {
+    let row = &values[k * i..k * (i + 1)];
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let mut last_line = usize::MAX;
-        for &i in idx {
-            let row = &values[k * i as usize..k * (i as usize + 1)];
-            for v in row.first().into_iter().chain(row.last()) {
-                let ptr = std::ptr::from_ref(v);
-                let line = ptr as usize / 64;
-                if line != last_line {
-                    last_line = line;
-                    // SAFETY: as in `prefetch`; the pointer points into `values`.
-                    unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr.cast::<i8>()) };
-                }
-            }
+        for v in row.first().into_iter().chain(row.last()) {
+            // SAFETY: as in `prefetch`; the pointer points into `values`.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(std::ptr::from_ref(v).cast::<i8>()) };
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        std::hint::black_box((values.first(), k, idx.first()));
+        std::hint::black_box(row.first());
     }
 }
 
-/// One batch of a tile's points: input rows, record slots, log-odds of the softmax.
+/// One batch of a tile's points: input rows, record slots, and the points' contributions
+/// (clamped alpha, evidence and log-odds quanta), `(len, K)` row-major.
 struct Batch {
     idx: [u32; BATCH],
     slots: [u32; BATCH],
     len: usize,
-    lo: Vec<f64>,
+    alpha: Vec<f32>,
+    softmax: Vec<f32>,
+    clamped: Vec<f32>,
+    evidence: Vec<u64>,
+    log_odds: Vec<i64>,
 }
 
 impl Batch {
@@ -346,7 +344,11 @@ impl Batch {
             idx: [0; BATCH],
             slots: [0; BATCH],
             len: 0,
-            lo: vec![0.0; BATCH * k],
+            alpha: vec![0.0; BATCH * k],
+            softmax: vec![0.0; BATCH * k],
+            clamped: vec![0.0; BATCH * k],
+            evidence: vec![0; BATCH * k],
+            log_odds: vec![0; BATCH * k],
         }
     }
 }
@@ -370,99 +372,112 @@ pub(super) fn integrate_tile(
     with_shape!(*layout, shape => integrate_tile_with(tile, shape, runs, frame))
 }
 
-/// Find (or create) the records of `batch`, prefetch them, and compute its log-odds.
+/// Find (or create) the record of point `j` of `batch` and prefetch it.
 #[inline(always)]
-fn prepare<S: RecordShape>(
+fn resolve<S: RecordShape>(
     tile: &mut Tile,
     shape: S,
     batch: &mut Batch,
+    j: usize,
     frame: &Frame<'_, '_>,
     stats: &mut IntegrateStats,
 ) {
-    let k = shape.k();
-    let idx = &batch.idx[..batch.len];
-    for (s, &i) in batch.slots.iter_mut().zip(idx) {
-        let (slot, new) = tile.slot_or_insert(shape, frame.locals[i as usize] as usize);
-        stats.new_cells += u64::from(new);
-        prefetch(tile.record(shape, slot));
-        *s = slot as u32;
-    }
-    let lo = &mut batch.lo[..batch.len * k];
-    let softmax = frame.input.softmax;
-    for (dst, &i) in lo.chunks_exact_mut(k).zip(idx) {
-        let i = i as usize;
-        for (d, &q) in dst.iter_mut().zip(&softmax[k * i..k * (i + 1)]) {
-            *d = f64::from(q);
-        }
-    }
-    logit_in_place(lo, Q_MIN);
+    let local = frame.locals[batch.idx[j] as usize] as usize;
+    let (slot, new) = tile.slot_or_insert(shape, local);
+    stats.new_cells += u64::from(new);
+    prefetch(tile.record(shape, slot));
+    batch.slots[j] = slot as u32;
 }
 
-/// Every point of `batch` updates its record, in input order.
+/// The contributions of `batch`'s points: their input rows gathered, then quantized.
+#[inline(always)]
+fn contributions(batch: &mut Batch, k: usize, frame: &Frame<'_, '_>) {
+    let rows = batch.len * k;
+    let (input_alpha, input_softmax) = (frame.input.alpha, frame.input.softmax);
+    for ((a, q), &i) in batch.alpha[..rows]
+        .chunks_exact_mut(k)
+        .zip(batch.softmax[..rows].chunks_exact_mut(k))
+        .zip(&batch.idx[..batch.len])
+    {
+        let i = i as usize;
+        a.copy_from_slice(&input_alpha[k * i..k * (i + 1)]);
+        q.copy_from_slice(&input_softmax[k * i..k * (i + 1)]);
+    }
+    quantize_batch(
+        &batch.alpha[..rows],
+        &batch.softmax[..rows],
+        &mut batch.clamped[..rows],
+        &mut batch.evidence[..rows],
+        &mut batch.log_odds[..rows],
+    );
+}
+
+/// Point `j` of `batch` updates its record.
 #[inline(always)]
 fn update<S: RecordShape>(
     tile: &mut Tile,
     shape: S,
     batch: &Batch,
+    j: usize,
     frame: &Frame<'_, '_>,
-    scratch: &mut [f32],
+    old_alpha: &mut [f32],
     stats: &mut IntegrateStats,
 ) {
     let k = shape.k();
     let w = shape.words();
     let ts = frame.timestamps[frame.ts_index as usize];
-    let (new_alpha, old_alpha) = scratch.split_at_mut(k);
-    let alpha = frame.input.alpha;
-    let idx = &batch.idx[..batch.len];
-    for ((l, &i), &slot) in batch.lo.chunks_exact(k).zip(idx).zip(&batch.slots) {
-        let i = i as usize;
-        let a = &alpha[k * i..k * (i + 1)];
-        let rec = &mut tile.record_mut(shape, slot as usize)[..w];
-        let count = shape.count(rec);
-        if count >= MAX_CELL_COUNT {
-            stats.saturated += 1;
-            continue;
-        }
-        let mut s_new = 0.0f64;
-        for c in 0..k {
-            let ac = clamp_alpha(a[c]);
-            new_alpha[c] = ac;
-            s_new += f64::from(ac);
-            shape.add_evidence(rec, c, quantize_evidence(ac));
-            shape.add_log_odds(rec, c, round_to_i64(l[c] * LOG_ODDS_SCALE));
-        }
-        let old_index = shape.latest_index(rec);
-        // a record with count 0 has never been written: this is its first measurement
-        let replace = count == 0 || {
-            let old_ts = frame.timestamps[old_index as usize];
-            if ts != old_ts {
-                ts > old_ts
-            } else {
-                for (c, o) in old_alpha.iter_mut().enumerate() {
-                    *o = shape.latest_alpha(rec, c);
-                }
-                let s_old = shape.latest_strength(rec);
-                replaces(ts, new_alpha, s_new, old_ts, old_alpha, s_old)
-            }
-        };
-        if replace {
-            for (c, &ac) in new_alpha.iter().enumerate() {
-                shape.set_latest_alpha(rec, c, ac);
-            }
-            shape.set_meta(rec, count + 1, frame.ts_index);
-        } else {
-            shape.set_meta(rec, count + 1, old_index);
-        }
-        if let Some(inst) = frame.input.instances {
-            if inst[i] > 0 {
-                tile.add_instance(frame.locals[i] as usize, inst[i]);
-            }
-        }
-        stats.integrated += 1;
+    let a = &batch.clamped[j * k..(j + 1) * k];
+    let ev = &batch.evidence[j * k..(j + 1) * k];
+    let lo = &batch.log_odds[j * k..(j + 1) * k];
+    let rec = &mut tile.record_mut(shape, batch.slots[j] as usize)[..w];
+    let count = shape.count(rec);
+    if count >= MAX_CELL_COUNT {
+        stats.saturated += 1;
+        return;
     }
+    let mut s_new = 0.0f64;
+    for c in 0..k {
+        s_new += f64::from(a[c]);
+        shape.add_evidence(rec, c, ev[c]);
+        shape.add_log_odds(rec, c, lo[c]);
+    }
+    let old_index = shape.latest_index(rec);
+    // a record with count 0 has never been written: this is its first measurement
+    let replace = count == 0 || {
+        let old_ts = frame.timestamps[old_index as usize];
+        if ts != old_ts {
+            ts > old_ts
+        } else {
+            for (c, o) in old_alpha.iter_mut().enumerate() {
+                *o = shape.latest_alpha(rec, c);
+            }
+            let s_old = shape.latest_strength(rec);
+            replaces(ts, a, s_new, old_ts, old_alpha, s_old)
+        }
+    };
+    if replace {
+        for (c, &ac) in a.iter().enumerate() {
+            shape.set_latest_alpha(rec, c, ac);
+        }
+        shape.set_meta(rec, count + 1, frame.ts_index);
+    } else {
+        shape.set_meta(rec, count + 1, old_index);
+    }
+    if let Some(inst) = frame.input.instances {
+        let i = batch.idx[j] as usize;
+        if inst[i] > 0 {
+            tile.add_instance(frame.locals[i] as usize, inst[i]);
+        }
+    }
+    stats.integrated += 1;
 }
 
 /// The update of one tile by its points of the frame (runs in parallel across tiles).
+///
+/// Three batches are in flight, interleaved point by point so that the prefetches spread
+/// over the work: point `j` of `ahead` has its input rows and slot index entry prefetched,
+/// point `j` of `next` its record found (or created) and prefetched, point `j` of `cur`
+/// updates its record; then `next`'s contributions are computed.
 fn integrate_tile_with<S: RecordShape>(
     tile: &mut Tile,
     shape: S,
@@ -471,27 +486,39 @@ fn integrate_tile_with<S: RecordShape>(
 ) -> IntegrateStats {
     let k = shape.k();
     let mut stats = IntegrateStats::default();
-    let mut scratch = vec![0.0f32; 2 * k];
+    let mut old_alpha = vec![0.0f32; k];
     let mut points = TilePoints::new(runs);
-    // three batches in flight: `cur` updates its records, `next` has its records prefetched
-    // and its log-odds computed, `ahead` has its input rows prefetched
     let mut cur = Batch::new(k);
     let mut next = Batch::new(k);
     let mut ahead = Batch::new(k);
-    let fetch = |points: &mut TilePoints<'_>, b: &mut Batch| {
-        b.len = points.fill(&mut b.idx);
-        prefetch_rows(frame.input.softmax, k, &b.idx[..b.len]);
-        prefetch_rows(frame.input.alpha, k, &b.idx[..b.len]);
+    let fetch = |tile: &Tile, b: &Batch, j: usize| {
+        let i = b.idx[j] as usize;
+        prefetch_row(frame.input.softmax, k, i);
+        prefetch_row(frame.input.alpha, k, i);
+        tile.prefetch_slot(frame.locals[i] as usize);
     };
-    fetch(&mut points, &mut cur);
-    prepare(tile, shape, &mut cur, frame, &mut stats);
-    fetch(&mut points, &mut next);
+    cur.len = points.fill(&mut cur.idx);
+    for j in 0..cur.len {
+        resolve(tile, shape, &mut cur, j, frame, &mut stats);
+    }
+    contributions(&mut cur, k, frame);
+    next.len = points.fill(&mut next.idx);
+    for j in 0..next.len {
+        fetch(tile, &next, j);
+    }
+    // batches are full but the last, so cur.len >= next.len >= ahead.len
     while cur.len > 0 {
-        fetch(&mut points, &mut ahead);
-        if next.len > 0 {
-            prepare(tile, shape, &mut next, frame, &mut stats);
+        ahead.len = points.fill(&mut ahead.idx);
+        for j in 0..cur.len {
+            if j < ahead.len {
+                fetch(tile, &ahead, j);
+            }
+            if j < next.len {
+                resolve(tile, shape, &mut next, j, frame, &mut stats);
+            }
+            update(tile, shape, &cur, j, frame, &mut old_alpha, &mut stats);
         }
-        update(tile, shape, &cur, frame, &mut scratch, &mut stats);
+        contributions(&mut next, k, frame);
         std::mem::swap(&mut cur, &mut next);
         std::mem::swap(&mut next, &mut ahead);
     }

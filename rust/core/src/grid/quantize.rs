@@ -6,7 +6,7 @@
 //! built from all frames at once. The constants below are part of the map file format
 //! (`docs/map-format.md`).
 
-use super::fastmath::{logit, round_to_i64};
+use super::fastmath::{logit, round_to_i64, trunc_to_i64_small};
 
 /// Fractional bits of the evidence sums: one unit of alpha is `2^20` quanta.
 pub const EVIDENCE_FRAC_BITS: u32 = 20;
@@ -57,6 +57,76 @@ pub fn quantize_log_odds(l: f64) -> i64 {
     round_to_i64(l * LOG_ODDS_SCALE)
 }
 
+/// The quanta of a batch of measurements, value by value: `clamped = clamp_alpha(alpha)`,
+/// `evidence = quantize_evidence(clamped)`, `log_odds = quantize_log_odds(log_odds(softmax))`
+/// (`alpha` finite >= 1, `softmax` in [0, 1]; the outputs as long as the inputs).
+///
+/// Uses AVX2 when the CPU has it, with the same bits either way: the same IEEE operations
+/// (no fused multiply-add), and a truncation that is exact for these magnitudes
+/// (evidence <= 2^40 + 1/2, |log-odds| < 2^37 quanta).
+pub fn quantize_batch(
+    alpha: &[f32],
+    softmax: &[f32],
+    clamped: &mut [f32],
+    evidence: &mut [u64],
+    log_odds: &mut [i64],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            unsafe { quantize_batch_avx2(alpha, softmax, clamped, evidence, log_odds) };
+            return;
+        }
+    }
+    quantize_batch_with::<false>(alpha, softmax, clamped, evidence, log_odds);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn quantize_batch_avx2(
+    alpha: &[f32],
+    softmax: &[f32],
+    clamped: &mut [f32],
+    evidence: &mut [u64],
+    log_odds: &mut [i64],
+) {
+    quantize_batch_with::<true>(alpha, softmax, clamped, evidence, log_odds);
+}
+
+/// `VECTOR`: truncate with [`trunc_to_i64_small`] (vectorizes where `trunc` is an
+/// instruction) instead of a cast; both give the same integers here.
+#[inline(always)]
+fn quantize_batch_with<const VECTOR: bool>(
+    alpha: &[f32],
+    softmax: &[f32],
+    clamped: &mut [f32],
+    evidence: &mut [u64],
+    log_odds_out: &mut [i64],
+) {
+    for ((a, c), e) in alpha
+        .iter()
+        .zip(clamped.iter_mut())
+        .zip(evidence.iter_mut())
+    {
+        *c = clamp_alpha(*a);
+        let x = f64::from(*c) * EVIDENCE_SCALE + 0.5;
+        *e = if VECTOR {
+            trunc_to_i64_small(x) as u64
+        } else {
+            x as u64
+        };
+    }
+    for (q, l) in softmax.iter().zip(log_odds_out.iter_mut()) {
+        let x = log_odds(*q) * LOG_ODDS_SCALE;
+        *l = if VECTOR {
+            trunc_to_i64_small(x + 0.5f64.copysign(x))
+        } else {
+            round_to_i64(x)
+        };
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -69,6 +139,38 @@ mod tests {
         let max_lo = quantize_log_odds(log_odds(1.0)).unsigned_abs();
         assert_eq!(max_lo, quantize_log_odds(log_odds(0.0)).unsigned_abs());
         assert!(i64::try_from(u64::from(MAX_CELL_COUNT) * max_lo).is_ok());
+    }
+
+    #[test]
+    fn batch_equals_value_by_value() {
+        // ties (alpha * 2^20 ending in .5), the clamps, and a sweep of softmax values
+        let mut alpha = vec![
+            1.0f32,
+            1.0 + 2f32.powi(-21),
+            3.0 + 2f32.powi(-19),
+            ALPHA_MAX,
+        ];
+        alpha.extend([2.0 * ALPHA_MAX, f32::MAX, 7.25, 1.000_001]);
+        alpha.extend((0..2000).map(|i| 1.0 + i as f32 * 0.731));
+        let mut softmax = vec![0.0f32, 1.0, 0.5, Q_MIN as f32, 1.0 - Q_MIN as f32, 1e-30];
+        softmax.extend((0..2000).map(|i| i as f32 / 2001.0));
+        softmax.resize(alpha.len(), 0.25);
+        let n = alpha.len();
+        let (mut c, mut e, mut l) = (vec![0.0f32; n], vec![0u64; n], vec![0i64; n]);
+        quantize_batch(&alpha, &softmax, &mut c, &mut e, &mut l);
+        let (mut c2, mut e2, mut l2) = (vec![0.0f32; n], vec![0u64; n], vec![0i64; n]);
+        quantize_batch_with::<false>(&alpha, &softmax, &mut c2, &mut e2, &mut l2);
+        for i in 0..n {
+            assert_eq!(c[i], clamp_alpha(alpha[i]));
+            assert_eq!(e[i], quantize_evidence(c[i]), "alpha {}", alpha[i]);
+            assert_eq!(
+                l[i],
+                quantize_log_odds(log_odds(softmax[i])),
+                "q {}",
+                softmax[i]
+            );
+        }
+        assert_eq!((c, e, l), (c2, e2, l2));
     }
 
     #[test]
