@@ -355,8 +355,13 @@ pub struct ParticleScores {
     pub matched_instances: Vec<u32>,
 }
 
-/// The local cells ready for placement (struct of arrays): coordinates in cell units, weight,
-/// offset of its row in the banked confusion table, class, dense instance slot.
+/// The local cells ready for placement (struct of arrays), grouped by local class (stable: in
+/// their input order within a class): coordinates in cell units, weight, offset of its row in
+/// the banked confusion table, class, dense instance slot.
+///
+/// Grouping by class lets the class pass keep one local class per run of cells, so the sums of
+/// a run live in registers ([`class_sums`]) instead of being read and written in memory per
+/// cell.
 struct Prepared {
     a: Vec<f32>,
     b: Vec<f32>,
@@ -367,6 +372,8 @@ struct Prepared {
     num_slots: usize,
     /// Indices of the cells with a local instance, ascending.
     instance_cells: Vec<u32>,
+    /// Cells of local class c are `class_start[c]..class_start[c + 1]` (length K + 1).
+    class_start: Vec<usize>,
 }
 
 fn prepare(local: &LocalCells<'_>, opts: &ScoringOptions, resolution: f64) -> Result<Prepared> {
@@ -378,36 +385,61 @@ fn prepare(local: &LocalCells<'_>, opts: &ScoringOptions, resolution: f64) -> Re
         ids.sort_unstable();
         ids.dedup();
     }
+    let kept = |j: usize| {
+        let (a, b) = (
+            local.xy[2 * j] / resolution,
+            local.xy[2 * j + 1] / resolution,
+        );
+        (local.classes[j] as usize) < k
+            && a.abs() <= MAX_LOCAL_CELLS
+            && b.abs() <= MAX_LOCAL_CELLS
+            && local.uncertainty[j].is_finite()
+    };
+    // Counting sort by class, stable.
+    let mut class_start = vec![0usize; k + 1];
+    for j in 0..m {
+        if kept(j) {
+            class_start[local.classes[j] as usize + 1] += 1;
+        }
+    }
+    for c in 0..k {
+        class_start[c + 1] += class_start[c];
+    }
+    let n = class_start[k];
+    let mut order = vec![0u32; n];
+    let mut next = class_start.clone();
+    for j in 0..m {
+        if kept(j) {
+            let c = local.classes[j] as usize;
+            order[next[c]] = j as u32;
+            next[c] += 1;
+        }
+    }
     let mut p = Prepared {
-        a: Vec::with_capacity(m),
-        b: Vec::with_capacity(m),
-        w: Vec::with_capacity(m),
-        row: Vec::with_capacity(m),
-        class: Vec::with_capacity(m),
-        slot: Vec::with_capacity(m),
+        a: Vec::with_capacity(n),
+        b: Vec::with_capacity(n),
+        w: Vec::with_capacity(n),
+        row: Vec::with_capacity(n),
+        class: Vec::with_capacity(n),
+        slot: Vec::with_capacity(n),
         num_slots: ids.len(),
         instance_cells: Vec::new(),
+        class_start,
     };
-    for j in 0..m {
+    for &j in &order {
+        let j = j as usize;
         let (x, y) = (local.xy[2 * j], local.xy[2 * j + 1]);
         let class = local.classes[j];
         let u = f64::from(local.uncertainty[j]);
-        let (a, b) = (x / resolution, y / resolution);
-        if (class as usize) >= k
-            || !(a.abs() <= MAX_LOCAL_CELLS && b.abs() <= MAX_LOCAL_CELLS)
-            || !u.is_finite()
-        {
-            continue;
-        }
         let inst = local.instances[j];
-        p.a.push(a as f32);
-        p.b.push(b as f32);
+        p.a.push((x / resolution) as f32);
+        p.b.push((y / resolution) as f32);
         p.w.push(if opts.use_uncertainty {
             1.0 / u.max(opts.uncertainty_eps)
         } else {
             1.0
         });
-        // Cell j accumulates into bank j % BANKS (BLOCK is a multiple of BANKS).
+        // Cell j accumulates into bank j % BANKS (used by the many-class pass).
         p.row
             .push(((p.class.len() % BANKS) * k * (k + 1) + class as usize * (k + 1)) as u32);
         p.class.push(class);
@@ -793,18 +825,51 @@ fn place_block(a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
     }
 }
 
-/// `place_block` compiled for AVX2 (8 floats per instruction instead of 4).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn place_block_avx2(a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
-    place_block(a, b, pl, out)
+/// [`place_block`], then the global label under each placed cell (`VOID_ID` outside the
+/// window) into `under`. Returns the number of cells.
+#[inline(always)]
+fn place_and_gather(
+    a: &[f32],
+    b: &[f32],
+    pl: &Placement,
+    labels: &[u8],
+    idx: &mut [u32; BLOCK],
+    under: &mut [u8; BLOCK],
+) -> usize {
+    place_block(a, b, pl, idx);
+    let n = a.len().min(b.len()).min(BLOCK);
+    for (g, &flat) in under.iter_mut().zip(&idx[..n]) {
+        *g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
+    }
+    n
 }
 
-/// `place_block` compiled for AVX-512 (16 floats per instruction).
+/// `place_and_gather` compiled for AVX2 (8 floats per instruction instead of 4).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn place_and_gather_avx2(
+    a: &[f32],
+    b: &[f32],
+    pl: &Placement,
+    labels: &[u8],
+    idx: &mut [u32; BLOCK],
+    under: &mut [u8; BLOCK],
+) -> usize {
+    place_and_gather(a, b, pl, labels, idx, under)
+}
+
+/// `place_and_gather` compiled for AVX-512 (16 floats per instruction).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn place_block_avx512(a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
-    place_block(a, b, pl, out)
+fn place_and_gather_avx512(
+    a: &[f32],
+    b: &[f32],
+    pl: &Placement,
+    labels: &[u8],
+    idx: &mut [u32; BLOCK],
+    under: &mut [u8; BLOCK],
+) -> usize {
+    place_and_gather(a, b, pl, labels, idx, under)
 }
 
 /// The widest vector unit this CPU has, detected once per scoring call.
@@ -821,7 +886,9 @@ impl Simd {
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+            {
                 return Self::Avx512;
             }
             if std::arch::is_x86_feature_detected!("avx2") {
@@ -832,15 +899,47 @@ impl Simd {
     }
 
     #[inline(always)]
-    fn place(self, a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
+    fn class_sums<const INSTANCES: bool>(
+        self,
+        under: &[u8],
+        w: &[f64],
+        labels: LabelCode,
+        acc: &mut LaneSums,
+        candidates: &mut CandidateMask,
+    ) -> u32 {
         match self {
-            Self::Baseline => place_block(a, b, pl, out),
+            Self::Baseline => class_sums::<INSTANCES>(under, w, labels, acc, candidates),
             // SAFETY: `detect` returned this variant only after the CPU reported the feature.
             #[cfg(target_arch = "x86_64")]
-            Self::Avx2 => unsafe { place_block_avx2(a, b, pl, out) },
+            Self::Avx2 => unsafe {
+                class_sums_avx2::<INSTANCES>(under, w, labels, acc, candidates)
+            },
+            // SAFETY: as above (`detect` checks avx512bw too).
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => unsafe {
+                class_sums_avx512::<INSTANCES>(under, w, labels, acc, candidates)
+            },
+        }
+    }
+
+    #[inline(always)]
+    fn place_and_gather(
+        self,
+        a: &[f32],
+        b: &[f32],
+        pl: &Placement,
+        labels: &[u8],
+        idx: &mut [u32; BLOCK],
+        under: &mut [u8; BLOCK],
+    ) -> usize {
+        match self {
+            Self::Baseline => place_and_gather(a, b, pl, labels, idx, under),
+            // SAFETY: `detect` returned this variant only after the CPU reported the feature.
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => unsafe { place_and_gather_avx2(a, b, pl, labels, idx, under) },
             // SAFETY: as above.
             #[cfg(target_arch = "x86_64")]
-            Self::Avx512 => unsafe { place_block_avx512(a, b, pl, out) },
+            Self::Avx512 => unsafe { place_and_gather_avx512(a, b, pl, labels, idx, under) },
         }
     }
 }
@@ -860,9 +959,178 @@ fn label_tables(k: usize, flagged: bool) -> ([u8; 256], [bool; 256]) {
     (column, has_instance)
 }
 
+/// Up to this many classes the class pass keeps the sums of a block in registers
+/// ([`class_sums`], one pass per global class); more classes accumulate cell by cell into the
+/// banked confusion table.
+const FAST_CLASSES: usize = 16;
+
+/// How global labels code their class: `label & class_mask` is the class (`0x7F` for packed
+/// labels, `0xFF` otherwise), no information where it is `>= k`.
+#[derive(Debug, Clone, Copy)]
+struct LabelCode {
+    class_mask: u8,
+    flagged: bool,
+    k: usize,
+}
+
+impl LabelCode {
+    /// Whether a global label sends its cell through the instance pass: a flagged label
+    /// (packed maps), or any informative label (unpacked maps, whose instance layer is read at
+    /// every compared cell). The same as `has_instance[g] || (!flagged && column[g] < k)` of
+    /// [`label_tables`], with arithmetic only (so it vectorizes).
+    #[inline(always)]
+    fn is_candidate(self, g: u8) -> bool {
+        if self.flagged {
+            (g >= INSTANCE_FLAG) & (((g & !INSTANCE_FLAG) as usize) < self.k)
+        } else {
+            (g as usize) < self.k
+        }
+    }
+}
+
+/// Bit j of word j / 64: cell j of the block goes through the instance pass.
+type CandidateMask = [u64; BLOCK / 64];
+const _: () = assert!(BLOCK % 64 == 0);
+
+/// Per-lane partial sums of the class pass: `LANES` sums per global class (see
+/// [`class_sums`]), added up once per local class rather than once per block.
+type LaneSums = [f64; FAST_CLASSES * 16];
+
+/// Lanes per class of [`LaneSums`] for `k` classes.
+fn lanes_per_class(k: usize) -> usize {
+    if k <= 8 {
+        16
+    } else {
+        8
+    }
+}
+
+/// Add the lane sums of each global class `c < k` to `row[c]`.
+fn reduce_lane_sums(acc: &LaneSums, k: usize, row: &mut [f64]) {
+    let lanes = lanes_per_class(k);
+    for (sum, lanes) in row.iter_mut().zip(acc.chunks_exact(lanes)).take(k) {
+        *sum += lanes.iter().sum::<f64>();
+    }
+}
+
+/// The class pass over one block of cells of one local class: per global class c (`c < k <=
+/// FAST_CLASSES`), the weights `w_j` of the cells whose global class is c are added to the
+/// lane sums of c. `under` are the global labels under the cells. With `INSTANCES`, sets the
+/// instance candidates of the block in `candidates`. Returns the number of compared cells.
+///
+/// The sums stay in registers within a block (a compare and a masked add per class and lane)
+/// and in `acc` between blocks, where a per-cell update of the confusion table costs a load
+/// and a store per cell.
+#[inline(always)]
+fn class_sums<const INSTANCES: bool>(
+    under: &[u8],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    if INSTANCES {
+        candidate_mask(under, labels, candidates);
+    }
+    debug_assert!(labels.k <= FAST_CLASSES);
+    match labels.k {
+        0..=4 => class_sums_fixed::<4, 16>(under, w, labels, acc),
+        5..=8 => class_sums_fixed::<8, 16>(under, w, labels, acc),
+        _ => class_sums_fixed::<FAST_CLASSES, 8>(under, w, labels, acc),
+    }
+}
+
+/// The instance candidates of a block (see [`LabelCode::is_candidate`]) as bits.
+#[inline(always)]
+fn candidate_mask(under: &[u8], labels: LabelCode, candidates: &mut CandidateMask) {
+    candidates.fill(0);
+    for (word, chunk) in candidates.iter_mut().zip(under.chunks(64)) {
+        let mut bits = 0u64;
+        for (j, &g) in chunk.iter().enumerate() {
+            bits |= u64::from(labels.is_candidate(g)) << j;
+        }
+        *word = bits;
+    }
+}
+
+/// [`class_sums`] with `KC >= k` classes summed in one pass, `LANES` cells at a time (each
+/// class has `LANES / 8` independent vector sums, so the additions do not wait on each other).
+/// Classes `>= k` (labels without information) are summed too and then ignored.
+#[inline(always)]
+fn class_sums_fixed<const KC: usize, const LANES: usize>(
+    under: &[u8],
+    w: &[f64],
+    labels: LabelCode,
+    acc_out: &mut LaneSums,
+) -> u32 {
+    let (k, class_mask) = (labels.k, labels.class_mask);
+    let n = under.len().min(w.len());
+    let (under, w) = (&under[..n], &w[..n]);
+    let mut compared = 0u32;
+    for chunk in under.chunks(64) {
+        let mut bits = 0u64;
+        for (j, &g) in chunk.iter().enumerate() {
+            bits |= u64::from(((g & class_mask) as usize) < k) << j;
+        }
+        compared += bits.count_ones();
+    }
+    let mut acc = [[0.0f64; LANES]; KC];
+    for (acc, stored) in acc.iter_mut().zip(acc_out.chunks_exact(LANES)) {
+        acc.copy_from_slice(stored);
+    }
+    let mut gc = under.chunks_exact(LANES);
+    let mut wc = w.chunks_exact(LANES);
+    for (g, w) in (&mut gc).zip(&mut wc) {
+        for (c, acc) in acc.iter_mut().enumerate() {
+            for ((acc, &g), &w) in acc.iter_mut().zip(g).zip(w) {
+                *acc += if g & class_mask == c as u8 { w } else { 0.0 };
+            }
+        }
+    }
+    for (&g, &w) in gc.remainder().iter().zip(wc.remainder()) {
+        if let Some(acc) = acc.get_mut((g & class_mask) as usize) {
+            acc[0] += w;
+        }
+    }
+    for (acc, stored) in acc.iter().zip(acc_out.chunks_exact_mut(LANES)) {
+        stored.copy_from_slice(acc);
+    }
+    compared
+}
+
+/// `class_sums` compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn class_sums_avx2<const INSTANCES: bool>(
+    under: &[u8],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    class_sums::<INSTANCES>(under, w, labels, acc, candidates)
+}
+
+/// `class_sums` compiled for AVX-512.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn class_sums_avx512<const INSTANCES: bool>(
+    under: &[u8],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    class_sums::<INSTANCES>(under, w, labels, acc, candidates)
+}
+
 /// The hot loop: place every local cell, look up the global cell, accumulate the weighted
 /// confusion table `[bank][local class][global class or K = none]`, and collect the compared
 /// cells that touch an instance. Returns the number of compared cells.
+///
+/// The cells come grouped by local class ([`Prepared`]); each block of a class is placed
+/// (vectorized), its global labels are gathered into a buffer, and the class pass and the
+/// instance pass read that buffer.
 #[inline(always)]
 fn accumulate<const INSTANCES: bool>(
     global: &GlobalRaster<'_>,
@@ -876,107 +1144,136 @@ fn accumulate<const INSTANCES: bool>(
     // `GlobalRaster::new` guarantees nx * ny < u32::MAX: inside indices fit and differ from
     // OUTSIDE.
     let labels = global.labels;
+    let flagged = global.flagged;
+    let code = LabelCode {
+        class_mask: if flagged { !INSTANCE_FLAG } else { u8::MAX },
+        flagged,
+        k,
+    };
     let confusion = &mut scratch.confusion[..BANKS * table];
     // A table lookup rather than a comparison: LLVM turns `if g < k` into a branch, which
     // mispredicts on void cells.
-    let (column, has_instance) = label_tables(k, global.flagged);
+    let (column, has_instance) = label_tables(k, flagged);
     // Without flags every compared cell may carry a global instance.
-    let all_candidates = !global.flagged;
+    let all_candidates = !flagged;
     let mut compared = 0u32;
     let mut idx = [OUTSIDE; BLOCK];
-    let mut candidates = [0u16; BLOCK];
-    // labels whose cell goes through the instance pass: flagged, or (unflagged) informative
-    let candidate: [u8; 256] = std::array::from_fn(|g| {
-        (has_instance[g] || (all_candidates && (column[g] as usize) < k)) as u8
-    });
-    let n = prepared.a.len();
+    let mut under = [VOID_ID; BLOCK];
+    let mut candidates: CandidateMask = [0; BLOCK / 64];
     let mut local_instances = prepared.instance_cells.iter().peekable();
-    let mut start = 0usize;
-    while start < n {
-        let end = (start + BLOCK).min(n);
-        pl.simd.place(
-            &prepared.a[start..end],
-            &prepared.b[start..end],
-            pl,
-            &mut idx,
-        );
-        let rows = &prepared.row[start..end];
-        let weights = &prepared.w[start..end];
-        let mut any_candidate = 0u8;
-        for ((&flat, &row), &w) in idx.iter().zip(rows).zip(weights) {
-            let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-            let col = column[g as usize] as usize;
-            if let Some(acc) = confusion.get_mut(row as usize + col) {
-                *acc += w;
+    for c in 0..k {
+        let (first, last) = match (prepared.class_start.get(c), prepared.class_start.get(c + 1)) {
+            (Some(&first), Some(&last)) => (first, last),
+            _ => break,
+        };
+        let row_start = c * (k + 1);
+        let mut lane_sums: LaneSums = [0.0; FAST_CLASSES * 16];
+        let mut start = first;
+        while start < last {
+            let end = (start + BLOCK).min(last);
+            let len = pl.simd.place_and_gather(
+                &prepared.a[start..end],
+                &prepared.b[start..end],
+                pl,
+                labels,
+                &mut idx,
+                &mut under,
+            );
+            let under = &under[..len];
+            let weights = &prepared.w[start..end];
+            if k <= FAST_CLASSES {
+                compared += pl.simd.class_sums::<INSTANCES>(
+                    under,
+                    weights,
+                    code,
+                    &mut lane_sums,
+                    &mut candidates,
+                );
+            } else {
+                let rows = &prepared.row[start..end];
+                for ((&g, &row), &w) in under.iter().zip(rows).zip(weights) {
+                    let col = column[g as usize] as usize;
+                    if let Some(acc) = confusion.get_mut(row as usize + col) {
+                        *acc += w;
+                    }
+                    compared += (col < k) as u32;
+                }
+                if INSTANCES {
+                    candidate_mask(under, code, &mut candidates);
+                }
             }
-            compared += (col < k) as u32;
             if INSTANCES {
-                any_candidate |= candidate[g as usize];
+                let slots = &prepared.slot[start..end];
+                let local_classes = &prepared.class[start..end];
+                // Global instance cells are rare: most words are 0.
+                for (word_index, &word) in candidates.iter().enumerate() {
+                    let mut bits = word;
+                    while bits != 0 {
+                        let j = word_index * 64 + bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        let (Some(&flat), Some(&g), Some(&w), Some(&slot), Some(&local_class)) = (
+                            idx.get(j),
+                            under.get(j),
+                            weights.get(j),
+                            slots.get(j),
+                            local_classes.get(j),
+                        ) else {
+                            continue;
+                        };
+                        let gi = instances.get(flat as usize).copied().unwrap_or(0);
+                        if slot != NO_INSTANCE {
+                            if let Some(s) = scratch.slot_weight.get_mut(slot as usize) {
+                                *s += w;
+                            }
+                        }
+                        if gi > 0 {
+                            scratch.global_run.add(
+                                &mut scratch.global_weight,
+                                u64::from(gi as u32),
+                                w,
+                                0.0,
+                            );
+                            if slot != NO_INSTANCE {
+                                let vote = if column[g as usize] == local_class {
+                                    w
+                                } else {
+                                    0.0
+                                };
+                                scratch.pair_run.add(
+                                    &mut scratch.pairs,
+                                    pair_key(slot, gi),
+                                    vote,
+                                    w,
+                                );
+                            }
+                        }
+                    }
+                }
+                // Local instance cells inside the window over a global cell without an
+                // instance (informative or not: the instance union covers the local
+                // instance's footprint):
+                while let Some(&&j) = local_instances.peek() {
+                    let j = j as usize;
+                    if j >= end {
+                        break;
+                    }
+                    local_instances.next();
+                    let (flat, g) = (idx[j - start], under[j - start]);
+                    let valid = (column[g as usize] as usize) < k;
+                    let handled = has_instance[g as usize] || (all_candidates && valid);
+                    if flat != OUTSIDE && !handled {
+                        if let Some(s) = scratch.slot_weight.get_mut(prepared.slot[j] as usize) {
+                            *s += prepared.w[j];
+                        }
+                    }
+                }
             }
+            start = end;
         }
-        if INSTANCES {
-            // Kept out of the class loop above, which stays nearly as tight as without
-            // instances: global instance cells are rare, so most blocks have none and skip
-            // this pass.
-            let mut num_candidates = 0usize;
-            if any_candidate != 0 {
-                for (j, &flat) in idx[..end - start].iter().enumerate() {
-                    let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-                    if candidate[g as usize] != 0 {
-                        candidates[num_candidates] = j as u16;
-                        num_candidates += 1;
-                    }
-                }
-            }
-            let slots = &prepared.slot[start..end];
-            let local_classes = &prepared.class[start..end];
-            for &j in &candidates[..num_candidates.min(BLOCK)] {
-                let j = j as usize;
-                let flat = idx[j];
-                let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-                let col = column[g as usize];
-                let gi = instances.get(flat as usize).copied().unwrap_or(0);
-                let (w, slot) = (weights[j], slots[j]);
-                if slot != NO_INSTANCE {
-                    if let Some(s) = scratch.slot_weight.get_mut(slot as usize) {
-                        *s += w;
-                    }
-                }
-                if gi > 0 {
-                    scratch.global_run.add(
-                        &mut scratch.global_weight,
-                        u64::from(gi as u32),
-                        w,
-                        0.0,
-                    );
-                    if slot != NO_INSTANCE {
-                        let vote = if col == local_classes[j] { w } else { 0.0 };
-                        scratch
-                            .pair_run
-                            .add(&mut scratch.pairs, pair_key(slot, gi), vote, w);
-                    }
-                }
-            }
-            // Local instance cells inside the window over a global cell without an instance
-            // (informative or not: the instance union covers the local instance's footprint):
-            while let Some(&&j) = local_instances.peek() {
-                let j = j as usize;
-                if j >= end {
-                    break;
-                }
-                local_instances.next();
-                let flat = idx[j - start];
-                let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-                let valid = (column[g as usize] as usize) < k;
-                let handled = has_instance[g as usize] || (all_candidates && valid);
-                if flat != OUTSIDE && !handled {
-                    if let Some(s) = scratch.slot_weight.get_mut(prepared.slot[j] as usize) {
-                        *s += prepared.w[j];
-                    }
-                }
-            }
+        if k <= FAST_CLASSES {
+            // Bank 0 only: the local class's sums are added once.
+            reduce_lane_sums(&lane_sums, k, &mut confusion[row_start..row_start + k]);
         }
-        start = end;
     }
     if INSTANCES {
         scratch.global_run.flush(&mut scratch.global_weight);
