@@ -899,26 +899,22 @@ impl Simd {
     }
 
     #[inline(always)]
-    fn class_sums<const INSTANCES: bool>(
+    fn class_pass(
         self,
-        under: &[u8],
+        under: &[u8; BLOCK],
         w: &[f64],
         labels: LabelCode,
         acc: &mut LaneSums,
         candidates: &mut CandidateMask,
     ) -> u32 {
         match self {
-            Self::Baseline => class_sums::<INSTANCES>(under, w, labels, acc, candidates),
+            Self::Baseline => class_pass(under, w, labels, acc, candidates),
             // SAFETY: `detect` returned this variant only after the CPU reported the feature.
             #[cfg(target_arch = "x86_64")]
-            Self::Avx2 => unsafe {
-                class_sums_avx2::<INSTANCES>(under, w, labels, acc, candidates)
-            },
+            Self::Avx2 => unsafe { class_pass_avx2(under, w, labels, acc, candidates) },
             // SAFETY: as above (`detect` checks avx512bw too).
             #[cfg(target_arch = "x86_64")]
-            Self::Avx512 => unsafe {
-                class_sums_avx512::<INSTANCES>(under, w, labels, acc, candidates)
-            },
+            Self::Avx512 => unsafe { class_pass_avx512(under, w, labels, acc, candidates) },
         }
     }
 
@@ -1015,23 +1011,13 @@ fn reduce_lane_sums(acc: &LaneSums, k: usize, row: &mut [f64]) {
 
 /// The class pass over one block of cells of one local class: per global class c (`c < k <=
 /// FAST_CLASSES`), the weights `w_j` of the cells whose global class is c are added to the
-/// lane sums of c. `under` are the global labels under the cells. With `INSTANCES`, sets the
-/// instance candidates of the block in `candidates`. Returns the number of compared cells.
+/// lane sums of c. `under` are the global labels under the cells.
 ///
 /// The sums stay in registers within a block (a compare and a masked add per class and lane)
 /// and in `acc` between blocks, where a per-cell update of the confusion table costs a load
 /// and a store per cell.
 #[inline(always)]
-fn class_sums<const INSTANCES: bool>(
-    under: &[u8],
-    w: &[f64],
-    labels: LabelCode,
-    acc: &mut LaneSums,
-    candidates: &mut CandidateMask,
-) -> u32 {
-    if INSTANCES {
-        candidate_mask(under, labels, candidates);
-    }
+fn class_sums(under: &[u8], w: &[f64], labels: LabelCode, acc: &mut LaneSums) {
     debug_assert!(labels.k <= FAST_CLASSES);
     match labels.k {
         0..=4 => class_sums_fixed::<4, 16>(under, w, labels, acc),
@@ -1040,20 +1026,85 @@ fn class_sums<const INSTANCES: bool>(
     }
 }
 
-/// The instance candidates of a block (see [`LabelCode::is_candidate`]) as bits.
+/// The compared cells (informative global label) among the first `n` of a block, counted, and
+/// the instance candidates ([`LabelCode::is_candidate`]) as bits.
 #[inline(always)]
-fn candidate_mask(under: &[u8], labels: LabelCode, candidates: &mut CandidateMask) {
+fn block_masks(
+    under: &[u8; BLOCK],
+    n: usize,
+    labels: LabelCode,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    let (k, class_mask) = (labels.k, labels.class_mask);
     candidates.fill(0);
-    for (word, chunk) in candidates.iter_mut().zip(under.chunks(64)) {
-        let mut bits = 0u64;
+    let mut compared = 0u32;
+    for (word, chunk) in candidates.iter_mut().zip(under[..n.min(BLOCK)].chunks(64)) {
+        let (mut informative, mut candidate) = (0u64, 0u64);
         for (j, &g) in chunk.iter().enumerate() {
-            bits |= u64::from(labels.is_candidate(g)) << j;
+            informative |= u64::from(((g & class_mask) as usize) < k) << j;
+            candidate |= u64::from(labels.is_candidate(g)) << j;
         }
-        *word = bits;
+        compared += informative.count_ones();
+        *word = candidate;
     }
+    compared
 }
 
-/// [`class_sums`] with `KC >= k` classes summed in one pass, `LANES` cells at a time (each
+/// [`block_masks`] with AVX2 byte compares and `movemask`, 32 labels at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn block_masks_avx2(
+    under: &[u8; BLOCK],
+    n: usize,
+    labels: LabelCode,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    use std::arch::x86_64::{
+        __m256i, _mm256_and_si256, _mm256_cmpeq_epi8, _mm256_loadu_si256, _mm256_min_epu8,
+        _mm256_movemask_epi8, _mm256_set1_epi8,
+    };
+    let n = n.min(BLOCK);
+    // k is in 1..=254: informative <=> class <= k - 1, as unsigned bytes.
+    let last_class = _mm256_set1_epi8(labels.k.clamp(1, 255) as u8 as i8 - 1);
+    let class_mask = _mm256_set1_epi8(labels.class_mask as i8);
+    let mut compared = 0u32;
+    for (word_index, (word, labels64)) in candidates
+        .iter_mut()
+        .zip(under.chunks_exact(64))
+        .enumerate()
+    {
+        let start = word_index * 64;
+        if start >= n {
+            *word = 0;
+            continue;
+        }
+        let (mut informative, mut high) = (0u64, 0u64);
+        for (half, labels32) in labels64.chunks_exact(32).enumerate() {
+            // SAFETY: `labels32` holds 32 bytes; the load is unaligned.
+            let v = unsafe { _mm256_loadu_si256(labels32.as_ptr().cast::<__m256i>()) };
+            let class = _mm256_and_si256(v, class_mask);
+            let ok = _mm256_cmpeq_epi8(_mm256_min_epu8(class, last_class), class);
+            informative |= u64::from(_mm256_movemask_epi8(ok) as u32) << (32 * half);
+            high |= u64::from(_mm256_movemask_epi8(v) as u32) << (32 * half);
+        }
+        let valid = if n - start >= 64 {
+            u64::MAX
+        } else {
+            (1u64 << (n - start)) - 1
+        };
+        informative &= valid;
+        compared += informative.count_ones();
+        // A flagged label is an instance cell (bit 7 set) with an informative class.
+        *word = if labels.flagged {
+            informative & high
+        } else {
+            informative
+        };
+    }
+    compared
+}
+
+/// [`class_sums_fixed`] with `KC >= k` classes summed in one pass, `LANES` cells at a time (each
 /// class has `LANES / 8` independent vector sums, so the additions do not wait on each other).
 /// Classes `>= k` (labels without information) are summed too and then ignored.
 #[inline(always)]
@@ -1062,18 +1113,10 @@ fn class_sums_fixed<const KC: usize, const LANES: usize>(
     w: &[f64],
     labels: LabelCode,
     acc_out: &mut LaneSums,
-) -> u32 {
-    let (k, class_mask) = (labels.k, labels.class_mask);
+) {
+    let class_mask = labels.class_mask;
     let n = under.len().min(w.len());
     let (under, w) = (&under[..n], &w[..n]);
-    let mut compared = 0u32;
-    for chunk in under.chunks(64) {
-        let mut bits = 0u64;
-        for (j, &g) in chunk.iter().enumerate() {
-            bits |= u64::from(((g & class_mask) as usize) < k) << j;
-        }
-        compared += bits.count_ones();
-    }
     let mut acc = [[0.0f64; LANES]; KC];
     for (acc, stored) in acc.iter_mut().zip(acc_out.chunks_exact(LANES)) {
         acc.copy_from_slice(stored);
@@ -1095,33 +1138,54 @@ fn class_sums_fixed<const KC: usize, const LANES: usize>(
     for (acc, stored) in acc.iter().zip(acc_out.chunks_exact_mut(LANES)) {
         stored.copy_from_slice(acc);
     }
+}
+
+/// The class pass of a block ([`block_masks`] and [`class_sums`]), returning the number of
+/// compared cells; portable.
+#[inline(always)]
+fn class_pass(
+    under: &[u8; BLOCK],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    let n = w.len().min(BLOCK);
+    let compared = block_masks(under, n, labels, candidates);
+    class_sums(&under[..n], w, labels, acc);
     compared
 }
 
-/// `class_sums` compiled for AVX2.
+/// `class_pass` compiled for AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn class_sums_avx2<const INSTANCES: bool>(
-    under: &[u8],
+fn class_pass_avx2(
+    under: &[u8; BLOCK],
     w: &[f64],
     labels: LabelCode,
     acc: &mut LaneSums,
     candidates: &mut CandidateMask,
 ) -> u32 {
-    class_sums::<INSTANCES>(under, w, labels, acc, candidates)
+    let n = w.len().min(BLOCK);
+    let compared = block_masks_avx2(under, n, labels, candidates);
+    class_sums(&under[..n], w, labels, acc);
+    compared
 }
 
-/// `class_sums` compiled for AVX-512.
+/// `class_pass` compiled for AVX-512.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-fn class_sums_avx512<const INSTANCES: bool>(
-    under: &[u8],
+fn class_pass_avx512(
+    under: &[u8; BLOCK],
     w: &[f64],
     labels: LabelCode,
     acc: &mut LaneSums,
     candidates: &mut CandidateMask,
 ) -> u32 {
-    class_sums::<INSTANCES>(under, w, labels, acc, candidates)
+    let n = w.len().min(BLOCK);
+    let compared = block_masks_avx2(under, n, labels, candidates);
+    class_sums(&under[..n], w, labels, acc);
+    compared
 }
 
 /// The hot loop: place every local cell, look up the global cell, accumulate the weighted
@@ -1158,7 +1222,7 @@ fn accumulate<const INSTANCES: bool>(
     let all_candidates = !flagged;
     let mut compared = 0u32;
     let mut idx = [OUTSIDE; BLOCK];
-    let mut under = [VOID_ID; BLOCK];
+    let mut under_block = [VOID_ID; BLOCK];
     let mut candidates: CandidateMask = [0; BLOCK / 64];
     let mut local_instances = prepared.instance_cells.iter().peekable();
     for c in 0..k {
@@ -1177,19 +1241,20 @@ fn accumulate<const INSTANCES: bool>(
                 pl,
                 labels,
                 &mut idx,
-                &mut under,
+                &mut under_block,
             );
-            let under = &under[..len];
             let weights = &prepared.w[start..end];
             if k <= FAST_CLASSES {
-                compared += pl.simd.class_sums::<INSTANCES>(
-                    under,
+                compared += pl.simd.class_pass(
+                    &under_block,
                     weights,
                     code,
                     &mut lane_sums,
                     &mut candidates,
                 );
-            } else {
+            }
+            let under = &under_block[..len];
+            if k > FAST_CLASSES {
                 let rows = &prepared.row[start..end];
                 for ((&g, &row), &w) in under.iter().zip(rows).zip(weights) {
                     let col = column[g as usize] as usize;
@@ -1199,7 +1264,7 @@ fn accumulate<const INSTANCES: bool>(
                     compared += (col < k) as u32;
                 }
                 if INSTANCES {
-                    candidate_mask(under, code, &mut candidates);
+                    block_masks(&under_block, len, code, &mut candidates);
                 }
             }
             if INSTANCES {
