@@ -636,6 +636,17 @@ pub fn score_particles(
     particles: &[f64],
     opts: &ScoringOptions,
 ) -> Result<ParticleScores> {
+    score_particles_with(global, local, particles, opts, Simd::detect())
+}
+
+/// [`score_particles`] with the given vector unit (tests compare them).
+fn score_particles_with(
+    global: &GlobalRaster<'_>,
+    local: &LocalCells<'_>,
+    particles: &[f64],
+    opts: &ScoringOptions,
+    simd: Simd,
+) -> Result<ParticleScores> {
     opts.check()?;
     if particles.len() % 3 != 0 {
         return Err(CoreError::shape(
@@ -655,7 +666,6 @@ pub fn score_particles(
     }
     let prepared = prepare(local, opts, global.resolution)?;
     let k = opts.num_classes;
-    let simd = Simd::detect();
     let per_particle: Vec<OneScore> = particles
         .par_chunks_exact(3)
         .map_init(
@@ -883,6 +893,22 @@ enum Simd {
 }
 
 impl Simd {
+    /// Every variant this CPU can run, the portable one first.
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        let mut all = vec![Self::Baseline];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                all.push(Self::Avx2);
+            }
+            if Self::detect() == Self::Avx512 {
+                all.push(Self::Avx512);
+            }
+        }
+        all
+    }
+
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
@@ -1709,6 +1735,89 @@ mod tests {
             f64::NEG_INFINITY
         );
         assert!((log_add_exp(0.0, f64::NEG_INFINITY)).abs() < 1e-15);
+    }
+
+    /// Every vector unit gives the same bits: the class sums add in the same order and the
+    /// placement has no fused multiply-add. Large enough that classes span several blocks.
+    #[test]
+    fn every_vector_unit_gives_identical_scores() {
+        let mut rng = crate::localization::rng::Pcg64::new(11);
+        let (nx, ny) = (90usize, 70usize);
+        for k in [3usize, 4, 7, 12, 20, 130] {
+            let classes: Vec<u8> = (0..nx * ny)
+                .map(|_| {
+                    let r = rng.next_below(k as u64 + 2) as u8;
+                    if r as usize >= k {
+                        VOID_ID
+                    } else {
+                        r
+                    }
+                })
+                .collect();
+            let inst: Vec<i32> = (0..nx * ny)
+                .map(|i| {
+                    if (i / 3) % 4 == 0 {
+                        (i / 9) as i32 % 50
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let mut packed = vec![0u8; nx * ny];
+            let flagged = k <= 127;
+            if flagged {
+                pack_labels(&classes, &inst, k, &mut packed).unwrap();
+            } else {
+                packed.copy_from_slice(&classes);
+            }
+            let g =
+                GlobalRaster::new(&packed, Some(&inst), flagged, -40, -30, nx, ny, 0.3).unwrap();
+            let m = 2500;
+            let xy: Vec<f64> = (0..m)
+                .flat_map(|j| [(j % 50) as f64 * 0.3 - 7.4, (j / 50) as f64 * 0.3 - 7.4])
+                .collect();
+            let lc: Vec<u8> = (0..m)
+                .map(|_| {
+                    let r = rng.next_below(2 * k as u64) as usize;
+                    (if r < k { 0 } else { r - k }) as u8
+                })
+                .collect();
+            let lu: Vec<f32> = (0..m).map(|_| rng.next_f64() as f32).collect();
+            let li: Vec<i32> = (0..m).map(|_| rng.next_below(6) as i32).collect();
+            let local = LocalCells {
+                xy: &xy,
+                classes: &lc,
+                uncertainty: &lu,
+                instances: &li,
+            };
+            let particles: Vec<f64> = (0..8)
+                .flat_map(|_| {
+                    [
+                        rng.next_f64() * 10.0 - 6.0,
+                        rng.next_f64() * 10.0 - 4.0,
+                        rng.next_f64() * 6.0 - 3.0,
+                    ]
+                })
+                .collect();
+            for (metric, unc, instances) in [
+                (ClassMetric::MeanIoU, true, true),
+                (ClassMetric::Cosine, false, true),
+                (ClassMetric::Accuracy, true, false),
+            ] {
+                let mut o = opts(metric);
+                o.num_classes = k;
+                o.use_uncertainty = unc;
+                o.use_instances = instances;
+                o.regularizer = Some(10.0);
+                let all = Simd::available();
+                let reference = score_particles_with(&g, &local, &particles, &o, all[0]).unwrap();
+                assert!(reference.compared_cells.iter().any(|&c| c > 1000));
+                for &simd in &all[1..] {
+                    let s = score_particles_with(&g, &local, &particles, &o, simd).unwrap();
+                    assert_eq!(s, reference, "{simd:?}, k = {k}, {metric:?}");
+                }
+            }
+        }
     }
 
     proptest! {
