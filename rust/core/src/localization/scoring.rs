@@ -1779,7 +1779,7 @@ mod tests {
             let lc: Vec<u8> = (0..m)
                 .map(|_| {
                     let r = rng.next_below(2 * k as u64) as usize;
-                    (if r < k { 0 } else { r - k }) as u8
+                    r.saturating_sub(k) as u8
                 })
                 .collect();
             let lu: Vec<f32> = (0..m).map(|_| rng.next_f64() as f32).collect();
