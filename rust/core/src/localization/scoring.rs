@@ -1091,7 +1091,7 @@ fn block_masks_avx2(
     };
     let n = n.min(BLOCK);
     // k is in 1..=254: informative <=> class <= k - 1, as unsigned bytes.
-    let last_class = _mm256_set1_epi8(labels.k.clamp(1, 255) as u8 as i8 - 1);
+    let last_class = _mm256_set1_epi8((labels.k.clamp(1, 255) - 1) as u8 as i8);
     let class_mask = _mm256_set1_epi8(labels.class_mask as i8);
     let mut compared = 0u32;
     for (word_index, (word, labels64)) in candidates
