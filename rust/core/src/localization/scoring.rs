@@ -355,8 +355,13 @@ pub struct ParticleScores {
     pub matched_instances: Vec<u32>,
 }
 
-/// The local cells ready for placement (struct of arrays): coordinates in cell units, weight,
-/// offset of its row in the banked confusion table, class, dense instance slot.
+/// The local cells ready for placement (struct of arrays), grouped by local class (stable: in
+/// their input order within a class): coordinates in cell units, weight, offset of its row in
+/// the banked confusion table, class, dense instance slot.
+///
+/// Grouping by class lets the class pass keep one local class per run of cells, so the sums of
+/// a run live in registers ([`class_sums`]) instead of being read and written in memory per
+/// cell.
 struct Prepared {
     a: Vec<f32>,
     b: Vec<f32>,
@@ -367,6 +372,8 @@ struct Prepared {
     num_slots: usize,
     /// Indices of the cells with a local instance, ascending.
     instance_cells: Vec<u32>,
+    /// Cells of local class c are `class_start[c]..class_start[c + 1]` (length K + 1).
+    class_start: Vec<usize>,
 }
 
 fn prepare(local: &LocalCells<'_>, opts: &ScoringOptions, resolution: f64) -> Result<Prepared> {
@@ -378,36 +385,61 @@ fn prepare(local: &LocalCells<'_>, opts: &ScoringOptions, resolution: f64) -> Re
         ids.sort_unstable();
         ids.dedup();
     }
+    let kept = |j: usize| {
+        let (a, b) = (
+            local.xy[2 * j] / resolution,
+            local.xy[2 * j + 1] / resolution,
+        );
+        (local.classes[j] as usize) < k
+            && a.abs() <= MAX_LOCAL_CELLS
+            && b.abs() <= MAX_LOCAL_CELLS
+            && local.uncertainty[j].is_finite()
+    };
+    // Counting sort by class, stable.
+    let mut class_start = vec![0usize; k + 1];
+    for j in 0..m {
+        if kept(j) {
+            class_start[local.classes[j] as usize + 1] += 1;
+        }
+    }
+    for c in 0..k {
+        class_start[c + 1] += class_start[c];
+    }
+    let n = class_start[k];
+    let mut order = vec![0u32; n];
+    let mut next = class_start.clone();
+    for j in 0..m {
+        if kept(j) {
+            let c = local.classes[j] as usize;
+            order[next[c]] = j as u32;
+            next[c] += 1;
+        }
+    }
     let mut p = Prepared {
-        a: Vec::with_capacity(m),
-        b: Vec::with_capacity(m),
-        w: Vec::with_capacity(m),
-        row: Vec::with_capacity(m),
-        class: Vec::with_capacity(m),
-        slot: Vec::with_capacity(m),
+        a: Vec::with_capacity(n),
+        b: Vec::with_capacity(n),
+        w: Vec::with_capacity(n),
+        row: Vec::with_capacity(n),
+        class: Vec::with_capacity(n),
+        slot: Vec::with_capacity(n),
         num_slots: ids.len(),
         instance_cells: Vec::new(),
+        class_start,
     };
-    for j in 0..m {
+    for &j in &order {
+        let j = j as usize;
         let (x, y) = (local.xy[2 * j], local.xy[2 * j + 1]);
         let class = local.classes[j];
         let u = f64::from(local.uncertainty[j]);
-        let (a, b) = (x / resolution, y / resolution);
-        if (class as usize) >= k
-            || !(a.abs() <= MAX_LOCAL_CELLS && b.abs() <= MAX_LOCAL_CELLS)
-            || !u.is_finite()
-        {
-            continue;
-        }
         let inst = local.instances[j];
-        p.a.push(a as f32);
-        p.b.push(b as f32);
+        p.a.push((x / resolution) as f32);
+        p.b.push((y / resolution) as f32);
         p.w.push(if opts.use_uncertainty {
             1.0 / u.max(opts.uncertainty_eps)
         } else {
             1.0
         });
-        // Cell j accumulates into bank j % BANKS (BLOCK is a multiple of BANKS).
+        // Cell j accumulates into bank j % BANKS (used by the many-class pass).
         p.row
             .push(((p.class.len() % BANKS) * k * (k + 1) + class as usize * (k + 1)) as u32);
         p.class.push(class);
@@ -604,6 +636,17 @@ pub fn score_particles(
     particles: &[f64],
     opts: &ScoringOptions,
 ) -> Result<ParticleScores> {
+    score_particles_with(global, local, particles, opts, Simd::detect())
+}
+
+/// [`score_particles`] with the given vector unit (tests compare them).
+fn score_particles_with(
+    global: &GlobalRaster<'_>,
+    local: &LocalCells<'_>,
+    particles: &[f64],
+    opts: &ScoringOptions,
+    simd: Simd,
+) -> Result<ParticleScores> {
     opts.check()?;
     if particles.len() % 3 != 0 {
         return Err(CoreError::shape(
@@ -623,7 +666,6 @@ pub fn score_particles(
     }
     let prepared = prepare(local, opts, global.resolution)?;
     let k = opts.num_classes;
-    let simd = Simd::detect();
     let per_particle: Vec<OneScore> = particles
         .par_chunks_exact(3)
         .map_init(
@@ -793,18 +835,51 @@ fn place_block(a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
     }
 }
 
-/// `place_block` compiled for AVX2 (8 floats per instruction instead of 4).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn place_block_avx2(a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
-    place_block(a, b, pl, out)
+/// [`place_block`], then the global label under each placed cell (`VOID_ID` outside the
+/// window) into `under`. Returns the number of cells.
+#[inline(always)]
+fn place_and_gather(
+    a: &[f32],
+    b: &[f32],
+    pl: &Placement,
+    labels: &[u8],
+    idx: &mut [u32; BLOCK],
+    under: &mut [u8; BLOCK],
+) -> usize {
+    place_block(a, b, pl, idx);
+    let n = a.len().min(b.len()).min(BLOCK);
+    for (g, &flat) in under.iter_mut().zip(&idx[..n]) {
+        *g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
+    }
+    n
 }
 
-/// `place_block` compiled for AVX-512 (16 floats per instruction).
+/// `place_and_gather` compiled for AVX2 (8 floats per instruction instead of 4).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn place_and_gather_avx2(
+    a: &[f32],
+    b: &[f32],
+    pl: &Placement,
+    labels: &[u8],
+    idx: &mut [u32; BLOCK],
+    under: &mut [u8; BLOCK],
+) -> usize {
+    place_and_gather(a, b, pl, labels, idx, under)
+}
+
+/// `place_and_gather` compiled for AVX-512 (16 floats per instruction).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn place_block_avx512(a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
-    place_block(a, b, pl, out)
+fn place_and_gather_avx512(
+    a: &[f32],
+    b: &[f32],
+    pl: &Placement,
+    labels: &[u8],
+    idx: &mut [u32; BLOCK],
+    under: &mut [u8; BLOCK],
+) -> usize {
+    place_and_gather(a, b, pl, labels, idx, under)
 }
 
 /// The widest vector unit this CPU has, detected once per scoring call.
@@ -818,10 +893,28 @@ enum Simd {
 }
 
 impl Simd {
+    /// Every variant this CPU can run, the portable one first.
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        let mut all = vec![Self::Baseline];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                all.push(Self::Avx2);
+            }
+            if Self::detect() == Self::Avx512 {
+                all.push(Self::Avx512);
+            }
+        }
+        all
+    }
+
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+            {
                 return Self::Avx512;
             }
             if std::arch::is_x86_feature_detected!("avx2") {
@@ -832,15 +925,43 @@ impl Simd {
     }
 
     #[inline(always)]
-    fn place(self, a: &[f32], b: &[f32], pl: &Placement, out: &mut [u32; BLOCK]) {
+    fn class_pass(
+        self,
+        under: &[u8; BLOCK],
+        w: &[f64],
+        labels: LabelCode,
+        acc: &mut LaneSums,
+        candidates: &mut CandidateMask,
+    ) -> u32 {
         match self {
-            Self::Baseline => place_block(a, b, pl, out),
+            Self::Baseline => class_pass(under, w, labels, acc, candidates),
             // SAFETY: `detect` returned this variant only after the CPU reported the feature.
             #[cfg(target_arch = "x86_64")]
-            Self::Avx2 => unsafe { place_block_avx2(a, b, pl, out) },
+            Self::Avx2 => unsafe { class_pass_avx2(under, w, labels, acc, candidates) },
+            // SAFETY: as above (`detect` checks avx512bw too).
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => unsafe { class_pass_avx512(under, w, labels, acc, candidates) },
+        }
+    }
+
+    #[inline(always)]
+    fn place_and_gather(
+        self,
+        a: &[f32],
+        b: &[f32],
+        pl: &Placement,
+        labels: &[u8],
+        idx: &mut [u32; BLOCK],
+        under: &mut [u8; BLOCK],
+    ) -> usize {
+        match self {
+            Self::Baseline => place_and_gather(a, b, pl, labels, idx, under),
+            // SAFETY: `detect` returned this variant only after the CPU reported the feature.
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => unsafe { place_and_gather_avx2(a, b, pl, labels, idx, under) },
             // SAFETY: as above.
             #[cfg(target_arch = "x86_64")]
-            Self::Avx512 => unsafe { place_block_avx512(a, b, pl, out) },
+            Self::Avx512 => unsafe { place_and_gather_avx512(a, b, pl, labels, idx, under) },
         }
     }
 }
@@ -860,9 +981,246 @@ fn label_tables(k: usize, flagged: bool) -> ([u8; 256], [bool; 256]) {
     (column, has_instance)
 }
 
+/// Up to this many classes the class pass keeps the sums of a block in registers
+/// ([`class_sums`], one pass per global class); more classes accumulate cell by cell into the
+/// banked confusion table.
+const FAST_CLASSES: usize = 16;
+
+/// How global labels code their class: `label & class_mask` is the class (`0x7F` for packed
+/// labels, `0xFF` otherwise), no information where it is `>= k`.
+#[derive(Debug, Clone, Copy)]
+struct LabelCode {
+    class_mask: u8,
+    flagged: bool,
+    k: usize,
+}
+
+impl LabelCode {
+    /// Whether a global label sends its cell through the instance pass: a flagged label
+    /// (packed maps), or any informative label (unpacked maps, whose instance layer is read at
+    /// every compared cell). The same as `has_instance[g] || (!flagged && column[g] < k)` of
+    /// [`label_tables`], with arithmetic only (so it vectorizes).
+    #[inline(always)]
+    fn is_candidate(self, g: u8) -> bool {
+        if self.flagged {
+            (g >= INSTANCE_FLAG) & (((g & !INSTANCE_FLAG) as usize) < self.k)
+        } else {
+            (g as usize) < self.k
+        }
+    }
+}
+
+/// Bit j of word j / 64: cell j of the block goes through the instance pass.
+type CandidateMask = [u64; BLOCK / 64];
+const _: () = assert!(BLOCK % 64 == 0);
+
+/// Per-lane partial sums of the class pass: `LANES` sums per global class (see
+/// [`class_sums`]), added up once per local class rather than once per block.
+type LaneSums = [f64; FAST_CLASSES * 16];
+
+/// Lanes per class of [`LaneSums`] for `k` classes.
+fn lanes_per_class(k: usize) -> usize {
+    if k <= 8 {
+        16
+    } else {
+        8
+    }
+}
+
+/// Add the lane sums of each global class `c < k` to `row[c]`.
+fn reduce_lane_sums(acc: &LaneSums, k: usize, row: &mut [f64]) {
+    let lanes = lanes_per_class(k);
+    for (sum, lanes) in row.iter_mut().zip(acc.chunks_exact(lanes)).take(k) {
+        *sum += lanes.iter().sum::<f64>();
+    }
+}
+
+/// The class pass over one block of cells of one local class: per global class c (`c < k <=
+/// FAST_CLASSES`), the weights `w_j` of the cells whose global class is c are added to the
+/// lane sums of c. `under` are the global labels under the cells.
+///
+/// The sums stay in registers within a block (a compare and a masked add per class and lane)
+/// and in `acc` between blocks, where a per-cell update of the confusion table costs a load
+/// and a store per cell.
+#[inline(always)]
+fn class_sums(under: &[u8], w: &[f64], labels: LabelCode, acc: &mut LaneSums) {
+    debug_assert!(labels.k <= FAST_CLASSES);
+    match labels.k {
+        0..=4 => class_sums_fixed::<4, 16>(under, w, labels, acc),
+        5..=8 => class_sums_fixed::<8, 16>(under, w, labels, acc),
+        _ => class_sums_fixed::<FAST_CLASSES, 8>(under, w, labels, acc),
+    }
+}
+
+/// The compared cells (informative global label) among the first `n` of a block, counted, and
+/// the instance candidates ([`LabelCode::is_candidate`]) as bits.
+#[inline(always)]
+fn block_masks(
+    under: &[u8; BLOCK],
+    n: usize,
+    labels: LabelCode,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    let (k, class_mask) = (labels.k, labels.class_mask);
+    candidates.fill(0);
+    let mut compared = 0u32;
+    for (word, chunk) in candidates.iter_mut().zip(under[..n.min(BLOCK)].chunks(64)) {
+        let (mut informative, mut candidate) = (0u64, 0u64);
+        for (j, &g) in chunk.iter().enumerate() {
+            informative |= u64::from(((g & class_mask) as usize) < k) << j;
+            candidate |= u64::from(labels.is_candidate(g)) << j;
+        }
+        compared += informative.count_ones();
+        *word = candidate;
+    }
+    compared
+}
+
+/// [`block_masks`] with AVX2 byte compares and `movemask`, 32 labels at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn block_masks_avx2(
+    under: &[u8; BLOCK],
+    n: usize,
+    labels: LabelCode,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    use std::arch::x86_64::{
+        __m256i, _mm256_and_si256, _mm256_cmpeq_epi8, _mm256_loadu_si256, _mm256_min_epu8,
+        _mm256_movemask_epi8, _mm256_set1_epi8,
+    };
+    let n = n.min(BLOCK);
+    // k is in 1..=254: informative <=> class <= k - 1, as unsigned bytes.
+    let last_class = _mm256_set1_epi8((labels.k.clamp(1, 255) - 1) as u8 as i8);
+    let class_mask = _mm256_set1_epi8(labels.class_mask as i8);
+    let mut compared = 0u32;
+    for (word_index, (word, labels64)) in candidates
+        .iter_mut()
+        .zip(under.chunks_exact(64))
+        .enumerate()
+    {
+        let start = word_index * 64;
+        if start >= n {
+            *word = 0;
+            continue;
+        }
+        let (mut informative, mut high) = (0u64, 0u64);
+        for (half, labels32) in labels64.chunks_exact(32).enumerate() {
+            // SAFETY: `labels32` holds 32 bytes; the load is unaligned.
+            let v = unsafe { _mm256_loadu_si256(labels32.as_ptr().cast::<__m256i>()) };
+            let class = _mm256_and_si256(v, class_mask);
+            let ok = _mm256_cmpeq_epi8(_mm256_min_epu8(class, last_class), class);
+            informative |= u64::from(_mm256_movemask_epi8(ok) as u32) << (32 * half);
+            high |= u64::from(_mm256_movemask_epi8(v) as u32) << (32 * half);
+        }
+        let valid = if n - start >= 64 {
+            u64::MAX
+        } else {
+            (1u64 << (n - start)) - 1
+        };
+        informative &= valid;
+        compared += informative.count_ones();
+        // A flagged label is an instance cell (bit 7 set) with an informative class.
+        *word = if labels.flagged {
+            informative & high
+        } else {
+            informative
+        };
+    }
+    compared
+}
+
+/// [`class_sums_fixed`] with `KC >= k` classes summed in one pass, `LANES` cells at a time (each
+/// class has `LANES / 8` independent vector sums, so the additions do not wait on each other).
+/// Classes `>= k` (labels without information) are summed too and then ignored.
+#[inline(always)]
+fn class_sums_fixed<const KC: usize, const LANES: usize>(
+    under: &[u8],
+    w: &[f64],
+    labels: LabelCode,
+    acc_out: &mut LaneSums,
+) {
+    let class_mask = labels.class_mask;
+    let n = under.len().min(w.len());
+    let (under, w) = (&under[..n], &w[..n]);
+    let mut acc = [[0.0f64; LANES]; KC];
+    for (acc, stored) in acc.iter_mut().zip(acc_out.chunks_exact(LANES)) {
+        acc.copy_from_slice(stored);
+    }
+    let mut gc = under.chunks_exact(LANES);
+    let mut wc = w.chunks_exact(LANES);
+    for (g, w) in (&mut gc).zip(&mut wc) {
+        for (c, acc) in acc.iter_mut().enumerate() {
+            for ((acc, &g), &w) in acc.iter_mut().zip(g).zip(w) {
+                *acc += if g & class_mask == c as u8 { w } else { 0.0 };
+            }
+        }
+    }
+    for (&g, &w) in gc.remainder().iter().zip(wc.remainder()) {
+        if let Some(acc) = acc.get_mut((g & class_mask) as usize) {
+            acc[0] += w;
+        }
+    }
+    for (acc, stored) in acc.iter().zip(acc_out.chunks_exact_mut(LANES)) {
+        stored.copy_from_slice(acc);
+    }
+}
+
+/// The class pass of a block ([`block_masks`] and [`class_sums`]), returning the number of
+/// compared cells; portable.
+#[inline(always)]
+fn class_pass(
+    under: &[u8; BLOCK],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    let n = w.len().min(BLOCK);
+    let compared = block_masks(under, n, labels, candidates);
+    class_sums(&under[..n], w, labels, acc);
+    compared
+}
+
+/// `class_pass` compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn class_pass_avx2(
+    under: &[u8; BLOCK],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    let n = w.len().min(BLOCK);
+    let compared = block_masks_avx2(under, n, labels, candidates);
+    class_sums(&under[..n], w, labels, acc);
+    compared
+}
+
+/// `class_pass` compiled for AVX-512.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn class_pass_avx512(
+    under: &[u8; BLOCK],
+    w: &[f64],
+    labels: LabelCode,
+    acc: &mut LaneSums,
+    candidates: &mut CandidateMask,
+) -> u32 {
+    let n = w.len().min(BLOCK);
+    let compared = block_masks_avx2(under, n, labels, candidates);
+    class_sums(&under[..n], w, labels, acc);
+    compared
+}
+
 /// The hot loop: place every local cell, look up the global cell, accumulate the weighted
 /// confusion table `[bank][local class][global class or K = none]`, and collect the compared
 /// cells that touch an instance. Returns the number of compared cells.
+///
+/// The cells come grouped by local class ([`Prepared`]); each block of a class is placed
+/// (vectorized), its global labels are gathered into a buffer, and the class pass and the
+/// instance pass read that buffer.
 #[inline(always)]
 fn accumulate<const INSTANCES: bool>(
     global: &GlobalRaster<'_>,
@@ -876,107 +1234,137 @@ fn accumulate<const INSTANCES: bool>(
     // `GlobalRaster::new` guarantees nx * ny < u32::MAX: inside indices fit and differ from
     // OUTSIDE.
     let labels = global.labels;
+    let flagged = global.flagged;
+    let code = LabelCode {
+        class_mask: if flagged { !INSTANCE_FLAG } else { u8::MAX },
+        flagged,
+        k,
+    };
     let confusion = &mut scratch.confusion[..BANKS * table];
     // A table lookup rather than a comparison: LLVM turns `if g < k` into a branch, which
     // mispredicts on void cells.
-    let (column, has_instance) = label_tables(k, global.flagged);
+    let (column, has_instance) = label_tables(k, flagged);
     // Without flags every compared cell may carry a global instance.
-    let all_candidates = !global.flagged;
+    let all_candidates = !flagged;
     let mut compared = 0u32;
     let mut idx = [OUTSIDE; BLOCK];
-    let mut candidates = [0u16; BLOCK];
-    // labels whose cell goes through the instance pass: flagged, or (unflagged) informative
-    let candidate: [u8; 256] = std::array::from_fn(|g| {
-        (has_instance[g] || (all_candidates && (column[g] as usize) < k)) as u8
-    });
-    let n = prepared.a.len();
+    let mut under_block = [VOID_ID; BLOCK];
+    let mut candidates: CandidateMask = [0; BLOCK / 64];
     let mut local_instances = prepared.instance_cells.iter().peekable();
-    let mut start = 0usize;
-    while start < n {
-        let end = (start + BLOCK).min(n);
-        pl.simd.place(
-            &prepared.a[start..end],
-            &prepared.b[start..end],
-            pl,
-            &mut idx,
-        );
-        let rows = &prepared.row[start..end];
-        let weights = &prepared.w[start..end];
-        let mut any_candidate = 0u8;
-        for ((&flat, &row), &w) in idx.iter().zip(rows).zip(weights) {
-            let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-            let col = column[g as usize] as usize;
-            if let Some(acc) = confusion.get_mut(row as usize + col) {
-                *acc += w;
+    for c in 0..k {
+        let (first, last) = match (prepared.class_start.get(c), prepared.class_start.get(c + 1)) {
+            (Some(&first), Some(&last)) => (first, last),
+            _ => break,
+        };
+        let row_start = c * (k + 1);
+        let mut lane_sums: LaneSums = [0.0; FAST_CLASSES * 16];
+        let mut start = first;
+        while start < last {
+            let end = (start + BLOCK).min(last);
+            let len = pl.simd.place_and_gather(
+                &prepared.a[start..end],
+                &prepared.b[start..end],
+                pl,
+                labels,
+                &mut idx,
+                &mut under_block,
+            );
+            let weights = &prepared.w[start..end];
+            if k <= FAST_CLASSES {
+                compared += pl.simd.class_pass(
+                    &under_block,
+                    weights,
+                    code,
+                    &mut lane_sums,
+                    &mut candidates,
+                );
             }
-            compared += (col < k) as u32;
+            let under = &under_block[..len];
+            if k > FAST_CLASSES {
+                let rows = &prepared.row[start..end];
+                for ((&g, &row), &w) in under.iter().zip(rows).zip(weights) {
+                    let col = column[g as usize] as usize;
+                    if let Some(acc) = confusion.get_mut(row as usize + col) {
+                        *acc += w;
+                    }
+                    compared += (col < k) as u32;
+                }
+                if INSTANCES {
+                    block_masks(&under_block, len, code, &mut candidates);
+                }
+            }
             if INSTANCES {
-                any_candidate |= candidate[g as usize];
+                let slots = &prepared.slot[start..end];
+                let local_classes = &prepared.class[start..end];
+                // Global instance cells are rare: most words are 0.
+                for (word_index, &word) in candidates.iter().enumerate() {
+                    let mut bits = word;
+                    while bits != 0 {
+                        let j = word_index * 64 + bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        let (Some(&flat), Some(&g), Some(&w), Some(&slot), Some(&local_class)) = (
+                            idx.get(j),
+                            under.get(j),
+                            weights.get(j),
+                            slots.get(j),
+                            local_classes.get(j),
+                        ) else {
+                            continue;
+                        };
+                        let gi = instances.get(flat as usize).copied().unwrap_or(0);
+                        if slot != NO_INSTANCE {
+                            if let Some(s) = scratch.slot_weight.get_mut(slot as usize) {
+                                *s += w;
+                            }
+                        }
+                        if gi > 0 {
+                            scratch.global_run.add(
+                                &mut scratch.global_weight,
+                                u64::from(gi as u32),
+                                w,
+                                0.0,
+                            );
+                            if slot != NO_INSTANCE {
+                                let vote = if column[g as usize] == local_class {
+                                    w
+                                } else {
+                                    0.0
+                                };
+                                scratch.pair_run.add(
+                                    &mut scratch.pairs,
+                                    pair_key(slot, gi),
+                                    vote,
+                                    w,
+                                );
+                            }
+                        }
+                    }
+                }
+                // Local instance cells inside the window over a global cell without an
+                // instance (informative or not: the instance union covers the local
+                // instance's footprint):
+                while let Some(&&j) = local_instances.peek() {
+                    let j = j as usize;
+                    if j >= end {
+                        break;
+                    }
+                    local_instances.next();
+                    let (flat, g) = (idx[j - start], under[j - start]);
+                    let valid = (column[g as usize] as usize) < k;
+                    let handled = has_instance[g as usize] || (all_candidates && valid);
+                    if flat != OUTSIDE && !handled {
+                        if let Some(s) = scratch.slot_weight.get_mut(prepared.slot[j] as usize) {
+                            *s += prepared.w[j];
+                        }
+                    }
+                }
             }
+            start = end;
         }
-        if INSTANCES {
-            // Kept out of the class loop above, which stays nearly as tight as without
-            // instances: global instance cells are rare, so most blocks have none and skip
-            // this pass.
-            let mut num_candidates = 0usize;
-            if any_candidate != 0 {
-                for (j, &flat) in idx[..end - start].iter().enumerate() {
-                    let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-                    if candidate[g as usize] != 0 {
-                        candidates[num_candidates] = j as u16;
-                        num_candidates += 1;
-                    }
-                }
-            }
-            let slots = &prepared.slot[start..end];
-            let local_classes = &prepared.class[start..end];
-            for &j in &candidates[..num_candidates.min(BLOCK)] {
-                let j = j as usize;
-                let flat = idx[j];
-                let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-                let col = column[g as usize];
-                let gi = instances.get(flat as usize).copied().unwrap_or(0);
-                let (w, slot) = (weights[j], slots[j]);
-                if slot != NO_INSTANCE {
-                    if let Some(s) = scratch.slot_weight.get_mut(slot as usize) {
-                        *s += w;
-                    }
-                }
-                if gi > 0 {
-                    scratch.global_run.add(
-                        &mut scratch.global_weight,
-                        u64::from(gi as u32),
-                        w,
-                        0.0,
-                    );
-                    if slot != NO_INSTANCE {
-                        let vote = if col == local_classes[j] { w } else { 0.0 };
-                        scratch
-                            .pair_run
-                            .add(&mut scratch.pairs, pair_key(slot, gi), vote, w);
-                    }
-                }
-            }
-            // Local instance cells inside the window over a global cell without an instance
-            // (informative or not: the instance union covers the local instance's footprint):
-            while let Some(&&j) = local_instances.peek() {
-                let j = j as usize;
-                if j >= end {
-                    break;
-                }
-                local_instances.next();
-                let flat = idx[j - start];
-                let g = labels.get(flat as usize).copied().unwrap_or(VOID_ID);
-                let valid = (column[g as usize] as usize) < k;
-                let handled = has_instance[g as usize] || (all_candidates && valid);
-                if flat != OUTSIDE && !handled {
-                    if let Some(s) = scratch.slot_weight.get_mut(prepared.slot[j] as usize) {
-                        *s += prepared.w[j];
-                    }
-                }
-            }
+        if k <= FAST_CLASSES {
+            // Bank 0 only: the local class's sums are added once.
+            reduce_lane_sums(&lane_sums, k, &mut confusion[row_start..row_start + k]);
         }
-        start = end;
     }
     if INSTANCES {
         scratch.global_run.flush(&mut scratch.global_weight);
@@ -1347,6 +1735,89 @@ mod tests {
             f64::NEG_INFINITY
         );
         assert!((log_add_exp(0.0, f64::NEG_INFINITY)).abs() < 1e-15);
+    }
+
+    /// Every vector unit gives the same bits: the class sums add in the same order and the
+    /// placement has no fused multiply-add. Large enough that classes span several blocks.
+    #[test]
+    fn every_vector_unit_gives_identical_scores() {
+        let mut rng = crate::localization::rng::Pcg64::new(11);
+        let (nx, ny) = (90usize, 70usize);
+        for k in [3usize, 4, 7, 12, 20, 130] {
+            let classes: Vec<u8> = (0..nx * ny)
+                .map(|_| {
+                    let r = rng.next_below(k as u64 + 2) as u8;
+                    if r as usize >= k {
+                        VOID_ID
+                    } else {
+                        r
+                    }
+                })
+                .collect();
+            let inst: Vec<i32> = (0..nx * ny)
+                .map(|i| {
+                    if (i / 3) % 4 == 0 {
+                        (i / 9) as i32 % 50
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let mut packed = vec![0u8; nx * ny];
+            let flagged = k <= 127;
+            if flagged {
+                pack_labels(&classes, &inst, k, &mut packed).unwrap();
+            } else {
+                packed.copy_from_slice(&classes);
+            }
+            let g =
+                GlobalRaster::new(&packed, Some(&inst), flagged, -40, -30, nx, ny, 0.3).unwrap();
+            let m = 2500;
+            let xy: Vec<f64> = (0..m)
+                .flat_map(|j| [(j % 50) as f64 * 0.3 - 7.4, (j / 50) as f64 * 0.3 - 7.4])
+                .collect();
+            let lc: Vec<u8> = (0..m)
+                .map(|_| {
+                    let r = rng.next_below(2 * k as u64) as usize;
+                    r.saturating_sub(k) as u8
+                })
+                .collect();
+            let lu: Vec<f32> = (0..m).map(|_| rng.next_f64() as f32).collect();
+            let li: Vec<i32> = (0..m).map(|_| rng.next_below(6) as i32).collect();
+            let local = LocalCells {
+                xy: &xy,
+                classes: &lc,
+                uncertainty: &lu,
+                instances: &li,
+            };
+            let particles: Vec<f64> = (0..8)
+                .flat_map(|_| {
+                    [
+                        rng.next_f64() * 10.0 - 6.0,
+                        rng.next_f64() * 10.0 - 4.0,
+                        rng.next_f64() * 6.0 - 3.0,
+                    ]
+                })
+                .collect();
+            for (metric, unc, instances) in [
+                (ClassMetric::MeanIoU, true, true),
+                (ClassMetric::Cosine, false, true),
+                (ClassMetric::Accuracy, true, false),
+            ] {
+                let mut o = opts(metric);
+                o.num_classes = k;
+                o.use_uncertainty = unc;
+                o.use_instances = instances;
+                o.regularizer = Some(10.0);
+                let all = Simd::available();
+                let reference = score_particles_with(&g, &local, &particles, &o, all[0]).unwrap();
+                assert!(reference.compared_cells.iter().any(|&c| c > 1000));
+                for &simd in &all[1..] {
+                    let s = score_particles_with(&g, &local, &particles, &o, simd).unwrap();
+                    assert_eq!(s, reference, "{simd:?}, k = {k}, {metric:?}");
+                }
+            }
+        }
     }
 
     proptest! {
