@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from uplam.cli.options import ConfigFileOption, OverridesOption
 from uplam.config import ConfigError, load_config
 
 app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True)
@@ -17,13 +18,8 @@ def dump(
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="Write to this file instead of stdout.")
     ] = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", "-c", help="YAML file to load first.")
-    ] = None,
-    overrides: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a value: section.key=value (repeatable)."),
-    ] = None,
+    config: ConfigFileOption = None,
+    overrides: OverridesOption = None,
 ) -> None:
     """Write the full configuration (defaults, then --config, then --set) as YAML."""
     try:

@@ -10,6 +10,7 @@ from typing import Annotated
 
 import typer
 
+from uplam.cli.options import ConfigFileOption, OverridesOption
 from uplam.config import ConfigError, load_config
 
 
@@ -26,10 +27,8 @@ def demo(
         int | None,
         typer.Option("--seed", min=0, help="Town and route seed (simulation.seed)."),
     ] = None,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config.")] = None,
-    overrides: Annotated[
-        list[str] | None, typer.Option("--set", help="Override: section.key=value (repeatable).")
-    ] = None,
+    config: ConfigFileOption = None,
+    overrides: OverridesOption = None,
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", help="Output folder (default: results/<timestamp>/)."),

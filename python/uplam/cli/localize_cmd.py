@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Annotated
 import numpy as np
 import typer
 
+from uplam.cli.options import ConfigFileOption, OverridesOption
 from uplam.config import ConfigError, load_config
 
 if TYPE_CHECKING:
@@ -43,10 +44,8 @@ def localize(
     seeds: Annotated[
         int, typer.Option("--seeds", "-s", min=1, help="Runs with seeds 0 .. S-1.")
     ] = 1,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="YAML config.")] = None,
-    overrides: Annotated[
-        list[str] | None, typer.Option("--set", help="Override: section.key=value (repeatable).")
-    ] = None,
+    config: ConfigFileOption = None,
+    overrides: OverridesOption = None,
     dataloader: Annotated[
         str | None, typer.Option("--dataloader", help="Dataloader name (default: guessed).")
     ] = None,

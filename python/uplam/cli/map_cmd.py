@@ -11,6 +11,8 @@ from typing import Annotated, Any
 
 import typer
 
+from uplam.cli.options import ConfigFileOption, OverridesOption
+
 METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax or latest."
 # Images of larger windows (e.g. a drive across a city at 0.1 m) are skipped with a warning;
 # the map file holds everything and PanopticMap.layers exports any sub-window.
@@ -59,13 +61,8 @@ def map_command(
         typer.Option("--out", "-o", help="Output folder (default: results/<timestamp>/)."),
     ] = None,
     method: Annotated[str | None, typer.Option("--method", "-m", help=METHOD_HELP)] = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", "-c", help="YAML configuration file.")
-    ] = None,
-    overrides: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a value: section.key=value (repeatable)."),
-    ] = None,
+    config: ConfigFileOption = None,
+    overrides: OverridesOption = None,
     dataloader: Annotated[
         str | None,
         typer.Option("--dataloader", "-d", help="Dataloader name (default: guessed)."),

@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from uplam.cli.options import ConfigFileOption, OverridesOption
 from uplam.config import ConfigError, load_config
 
 LONG_DRIVE_M = 2000.0
@@ -26,13 +27,8 @@ def simulate(
     long: Annotated[
         bool, typer.Option("--long", help=f"A {LONG_DRIVE_M:.0f} m drive instead of the demo.")
     ] = False,
-    config: Annotated[
-        Path | None, typer.Option("--config", "-c", help="YAML file to load first.")
-    ] = None,
-    overrides: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a value: section.key=value (repeatable)."),
-    ] = None,
+    config: ConfigFileOption = None,
+    overrides: OverridesOption = None,
     perception: Annotated[
         bool, typer.Option("--perception/--no-perception", help="Write simulated perception.")
     ] = True,

@@ -10,6 +10,7 @@ from typing import Annotated
 
 import typer
 
+from uplam.cli.options import ConfigFileOption, OverridesOption
 from uplam.config import ConfigError, load_config
 
 
@@ -44,13 +45,8 @@ def train(
             "validation split; synthetic holds out the trailing training.val_fraction).",
         ),
     ] = None,
-    config: Annotated[
-        Path | None, typer.Option("--config", "-c", help="YAML file to load first.")
-    ] = None,
-    overrides: Annotated[
-        list[str] | None,
-        typer.Option("--set", help="Override a value: section.key=value (repeatable)."),
-    ] = None,
+    config: ConfigFileOption = None,
+    overrides: OverridesOption = None,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
     resume: Annotated[
         Path | None,

@@ -1,0 +1,22 @@
+"""Command-line options that every command shares, so they read and behave the same everywhere."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+ConfigFileOption = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", help="YAML configuration file, loaded over the defaults."),
+]
+"""``--config/-c FILE``: a YAML file of :class:`uplam.config.UplamConfig` values."""
+
+OverridesOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", help="Override a value: section.key=value (repeatable; applied after --config)."
+    ),
+]
+"""``--set section.key=value``, repeatable, applied after ``--config``."""
