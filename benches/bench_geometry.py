@@ -8,22 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 
 import numpy as np
 
+from timing import best_time
 from uplam.geometry import cell_indices, transform_points_se2
-
-
-def best_time(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def numpy_se2(points: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:

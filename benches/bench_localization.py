@@ -24,22 +24,13 @@ from collections.abc import Callable
 
 import numpy as np
 
+from timing import best_time
 from uplam.classes import VOID_ID
 from uplam.geometry import GridWindow
 from uplam.localization import GlobalMap, LocalMap, ParticleFilter, ScoringOptions, score_particles
 
 RES = 0.1
 K = 4
-
-
-def best_time(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def cpu_seconds(fn: Callable[[], object], repeats: int) -> float:

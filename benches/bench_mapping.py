@@ -22,10 +22,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 
 import numpy as np
 
+from timing import best_time
 from uplam import UplamConfig, _core
 from uplam.geometry import se3_from_se2
 from uplam.mapping import AssociationCounts, AugmentedPoints, MapBuilder
@@ -124,15 +124,6 @@ class NumpyGrid:
         self.latest_s[cells] = s_win[newer]
 
 
-def best_of(repeats: int, fn) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=40)
@@ -177,7 +168,7 @@ def main() -> None:
     best = {name: float("inf") for name in runs}
     for _ in range(args.repeats):
         for name, fn in runs.items():
-            best[name] = min(best[name], best_of(1, fn))
+            best[name] = min(best[name], best_time(fn, 1, warm_up=False))
     m = state["map"]
     t_rust, t_kernel = best["rust"], best["kernel"]
     t_numpy = {v: best[v] for v in ("add.at", "bincount")}

@@ -14,28 +14,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 
 import numpy as np
 import torch
 
+from timing import best_time
 from uplam.classes import PAPER_TAXONOMY
 from uplam.config.training import NetworkConfig, TrainingConfig
 from uplam.perception.checkpoint import CheckpointMeta
 from uplam.perception.inference import EvidentialSegmenter
 from uplam.perception.loss import LossWeights, panoptic_loss
 from uplam.perception.model import EvidentialPanopticNet
-
-
-def best_time(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
