@@ -49,6 +49,44 @@ def _frames_csv(reports: list[Any]) -> str:
     return buf.getvalue()
 
 
+def _write_map_images(panoptic_map: Any, run_dir: Path, method: str) -> dict[str, Path]:
+    """``panoptic.png``, ``uncertainty.png`` and the ROS map_server pair of ``method``; none (an
+    empty dict) when the map window exceeds ``IMAGE_MAX_CELLS``."""
+    from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
+
+    window = panoptic_map.window()
+    if window.nx * window.ny > IMAGE_MAX_CELLS:
+        return {}
+    files = {
+        "panoptic_png": save_png(run_dir / "panoptic.png", panoptic_image(panoptic_map, method)),
+        "uncertainty_png": save_png(
+            run_dir / "uncertainty.png", uncertainty_image(panoptic_map, method)
+        ),
+    }
+    files["ros_png"], files["ros_yaml"] = export_ros_map(
+        panoptic_map, run_dir / "map_server.yaml", method
+    )
+    return files
+
+
+def _write_tables(
+    run_dir: Path, landmark_source: Any, frames_csv: str, cfg: Any
+) -> dict[str, Path]:
+    """``landmarks.csv``, ``frames.csv`` (given as text) and the resolved ``config.yaml`` of a
+    map run."""
+    from uplam.io import atomic_write_text
+
+    files = {
+        "landmarks": run_dir / "landmarks.csv",
+        "frames": run_dir / "frames.csv",
+        "config": run_dir / "config.yaml",
+    }
+    atomic_write_text(files["landmarks"], _landmarks_csv(landmark_source))
+    atomic_write_text(files["frames"], frames_csv)
+    cfg.save_yaml(files["config"])
+    return files
+
+
 def map_command(
     datasets: Annotated[
         list[Path],
@@ -126,7 +164,6 @@ def map_command(
     from uplam.data.registry import DataloaderRegistry
     from uplam.io import atomic_write_text, create_run_dir
     from uplam.mapping import MapBuilder
-    from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
     from uplam.perception.providers import resolve_perception
 
     try:
@@ -200,29 +237,16 @@ def map_command(
     chosen = cfg.mapping.method
     files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
     window = panoptic_map.window()
-    if window.nx * window.ny <= IMAGE_MAX_CELLS:
-        files["panoptic_png"] = save_png(
-            run_dir / "panoptic.png", panoptic_image(panoptic_map, chosen)
-        )
-        files["uncertainty_png"] = save_png(
-            run_dir / "uncertainty.png", uncertainty_image(panoptic_map, chosen)
-        )
-        files["ros_png"], files["ros_yaml"] = export_ros_map(
-            panoptic_map, run_dir / "map_server.yaml", chosen
-        )
-    else:
+    images = _write_map_images(panoptic_map, run_dir, chosen)
+    if not images:
         typer.echo(
             f"warning: the map window is {window.nx} x {window.ny} cells, more than "
             f"{IMAGE_MAX_CELLS}; skipped the PNG and map_server exports (export sub-windows "
             "with uplam.mapping.export)",
             err=True,
         )
-    files["landmarks"] = run_dir / "landmarks.csv"
-    atomic_write_text(files["landmarks"], _landmarks_csv(panoptic_map))
-    files["frames"] = run_dir / "frames.csv"
-    atomic_write_text(files["frames"], _frames_csv(builder.reports))
-    files["config"] = run_dir / "config.yaml"
-    cfg.save_yaml(files["config"])
+    files.update(images)
+    files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
     summary = {
         "dataset": str(dataset),
         "method": chosen,

@@ -43,13 +43,12 @@ def fleet_map(
     store: Path | None,
 ) -> None:
     """Build one map of ``datasets`` and write the run folder (see the module docstring)."""
-    from uplam.cli.map_cmd import IMAGE_MAX_CELLS, _landmarks_csv
+    from uplam.cli.map_cmd import _write_map_images, _write_tables
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.distributed.build import build_map
     from uplam.distributed.drives import DriveSpec
     from uplam.io import atomic_write_text
-    from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
     from uplam.perception.providers import resolve_perception
 
     if workers is not None and scheduler is None:
@@ -106,18 +105,7 @@ def fleet_map(
     if num_cells <= NPZ_MAX_CELLS:
         panoptic_map = result.open_map()
         files["map"] = panoptic_map.save(run_dir / "map.npz")
-        chosen = cfg.mapping.method
-        window = panoptic_map.window()
-        if window.nx * window.ny <= IMAGE_MAX_CELLS:
-            files["panoptic_png"] = save_png(
-                run_dir / "panoptic.png", panoptic_image(panoptic_map, chosen)
-            )
-            files["uncertainty_png"] = save_png(
-                run_dir / "uncertainty.png", uncertainty_image(panoptic_map, chosen)
-            )
-            files["ros_png"], files["ros_yaml"] = export_ros_map(
-                panoptic_map, run_dir / "map_server.yaml", chosen
-            )
+        files.update(_write_map_images(panoptic_map, run_dir, cfg.mapping.method))
     else:
         typer.echo(
             f"note: {num_cells} cells (> {NPZ_MAX_CELLS}): no map.npz or images; query the "
@@ -125,12 +113,7 @@ def fleet_map(
             err=True,
         )
     landmark_source: Any = panoptic_map if panoptic_map is not None else result.store
-    files["landmarks"] = run_dir / "landmarks.csv"
-    atomic_write_text(files["landmarks"], _landmarks_csv(landmark_source))
-    files["frames"] = run_dir / "frames.csv"
-    atomic_write_text(files["frames"], _frames_csv(result.reports))
-    files["config"] = run_dir / "config.yaml"
-    cfg.save_yaml(files["config"])
+    files.update(_write_tables(run_dir, landmark_source, _frames_csv(result.reports), cfg))
     window = (result.store or result.map).window()
     summary: dict[str, Any] = {
         "datasets": [str(p) for p in datasets],
