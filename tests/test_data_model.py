@@ -48,6 +48,14 @@ def test_custom_taxonomy_validation():
         t.id_of("sky")
 
 
+def test_taxonomy_records_round_trip():
+    records = PAPER_TAXONOMY.to_records(with_ids=True)
+    assert records[2] == {"id": 2, "name": "sign", "color": [30, 90, 255], "is_thing": True}
+    assert ClassTaxonomy.from_records(records) == PAPER_TAXONOMY
+    assert "id" not in PAPER_TAXONOMY.to_records()[0]
+    assert ClassTaxonomy.from_records(PAPER_TAXONOMY.to_records()) == PAPER_TAXONOMY
+
+
 def test_projection_of_point_ahead():
     cam = camera()
     uv, depth = cam.project(np.array([[5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]], dtype=np.float32))

@@ -8,8 +8,9 @@ build their own :class:`ClassTaxonomy` (in code or via the ``classes`` config se
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -60,6 +61,21 @@ class ClassTaxonomy:
                 for i, (name, color, thing) in enumerate(specs)
             )
         )
+
+    @classmethod
+    def from_records(cls, records: Iterable[Mapping[str, Any]]) -> ClassTaxonomy:
+        """Build from JSON records ``{"name", "color", "is_thing"}`` (as :meth:`to_records`
+        writes them; an ``id`` key is ignored: ids follow the order)."""
+        return cls.from_specs((str(r["name"]), r["color"], r["is_thing"]) for r in records)
+
+    def to_records(self, *, with_ids: bool = False) -> list[dict[str, Any]]:
+        """JSON-ready records ``{"name", "color", "is_thing"}`` in id order; ``with_ids`` puts
+        each class's ``id`` first, for readers of the file."""
+        return [
+            ({"id": c.id} if with_ids else {})
+            | {"name": c.name, "color": list(c.color), "is_thing": c.is_thing}
+            for c in self.classes
+        ]
 
     @property
     def num_classes(self) -> int:

@@ -113,17 +113,9 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise DriveFormatError(f"{path}: not a readable .npz archive ({exc})") from exc
 
 
-def _taxonomy_to_json(taxonomy: ClassTaxonomy) -> list[dict[str, Any]]:
-    return [
-        {"name": c.name, "color": list(c.color), "is_thing": c.is_thing} for c in taxonomy.classes
-    ]
-
-
 def _taxonomy_from_json(data: Any, source: Path) -> ClassTaxonomy:
     try:
-        return ClassTaxonomy.from_specs(
-            (str(c["name"]), tuple(c["color"]), bool(c["is_thing"])) for c in data
-        )
+        return ClassTaxonomy.from_records(data)
     except (KeyError, TypeError, ValueError) as exc:
         raise DriveFormatError(f"{source}: invalid taxonomy ({exc})") from exc
 
@@ -217,7 +209,7 @@ def write_meta(
         "cameras": list(calibration.camera_names),
         "lidar": {"columns": list(lidar_columns), "dtype": "float32", "frame": "lidar"},
         "calibration": calibration.to_dict(),
-        "taxonomy": _taxonomy_to_json(taxonomy),
+        "taxonomy": taxonomy.to_records(),
         "contents": dict(contents),
         "source": dict(source or {}),
     }

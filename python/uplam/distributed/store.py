@@ -44,13 +44,9 @@ from uplam.distributed.partial import (
 )
 from uplam.geometry.grid import GridWindow
 from uplam.mapping.landmarks import LandmarkData
+from uplam.mapping.map_file import quantization
 from uplam.mapping.panoptic_map import (
-    ALPHA_MAX,
-    EVIDENCE_FRAC_BITS,
-    LOG_ODDS_FRAC_BITS,
-    MAX_CELL_COUNT,
     RAW_FIELDS,
-    SOFTMAX_CLAMP,
     MapLayers,
     PanopticMap,
     RawCells,
@@ -92,16 +88,6 @@ def _zarr() -> Any:
             "the tile store needs zarr (>= 3.1.3): pip install 'uplam[dask]'"
         ) from exc
     return zarr
-
-
-def quantization() -> dict[str, Any]:
-    return {
-        "evidence_frac_bits": EVIDENCE_FRAC_BITS,
-        "alpha_max": ALPHA_MAX,
-        "log_odds_frac_bits": LOG_ODDS_FRAC_BITS,
-        "softmax_clamp": SOFTMAX_CLAMP,
-        "max_cell_count": MAX_CELL_COUNT,
-    }
 
 
 def tile_checksum(values: np.ndarray) -> int:
@@ -165,10 +151,7 @@ def _header(
         "resolution_m": grid.resolution,
         "tile_size_cells": grid.tile_size,
         "num_classes": grid.num_classes,
-        "taxonomy": [
-            {"id": c.id, "name": c.name, "color": list(c.color), "is_thing": c.is_thing}
-            for c in taxonomy.classes
-        ],
+        "taxonomy": taxonomy.to_records(with_ids=True),
         "quantization": quantization(),
         "latest_order": "timestamp, then larger S = sum(alpha), then alpha bit pattern",
         "instance_rule": "smallest landmark id among the landmarks whose points hit the cell",
@@ -420,9 +403,7 @@ class TileStore:
         if header.get("quantization") != quantization():
             raise self._fail(f"quantization {header.get('quantization')} differs from this uplam's")
         try:
-            self._taxonomy = ClassTaxonomy.from_specs(
-                (c["name"], c["color"], bool(c["is_thing"])) for c in header["taxonomy"]
-            )
+            self._taxonomy = ClassTaxonomy.from_records(header["taxonomy"])
             self._grid = GridSpec(
                 float(header["resolution_m"]),
                 int(header["tile_size_cells"]),

@@ -49,7 +49,8 @@ class MapFormatError(ValueError):
     """A map file is missing, truncated, corrupt, of another format or an unknown version."""
 
 
-def _quantization() -> dict[str, Any]:
+def quantization() -> dict[str, Any]:
+    """The fixed-point parameters a map file (or tile store) was written with."""
     return {
         "evidence_frac_bits": EVIDENCE_FRAC_BITS,
         "alpha_max": ALPHA_MAX,
@@ -103,11 +104,8 @@ def map_header(panoptic_map: PanopticMap, arrays: dict[str, np.ndarray]) -> dict
         "resolution_m": panoptic_map.resolution,
         "tile_size_cells": panoptic_map.tile_size,
         "num_classes": tax.num_classes,
-        "taxonomy": [
-            {"id": c.id, "name": c.name, "color": list(c.color), "is_thing": c.is_thing}
-            for c in tax.classes
-        ],
-        "quantization": _quantization(),
+        "taxonomy": tax.to_records(with_ids=True),
+        "quantization": quantization(),
         "latest_order": "timestamp, then larger S = sum(alpha), then alpha bit pattern",
         "instance_rule": "smallest landmark id among the landmarks whose points hit the cell",
         "landmarks": {"track_radius_m": panoptic_map.track_radius_m},
@@ -179,15 +177,13 @@ def load_map(path: str | Path) -> PanopticMap:
     resolution = float(_require(header, "resolution_m", (int, float), p))
     tile_size = int(_require(header, "tile_size_cells", int, p))
     k = int(_require(header, "num_classes", int, p))
-    if header.get("quantization") != _quantization():
+    if header.get("quantization") != quantization():
         raise MapFormatError(
             f"{p}: quantization {header.get('quantization')} differs from this uplam's "
-            f"{_quantization()}"
+            f"{quantization()}"
         )
     try:
-        taxonomy = ClassTaxonomy.from_specs(
-            (c["name"], c["color"], bool(c["is_thing"])) for c in header["taxonomy"]
-        )
+        taxonomy = ClassTaxonomy.from_records(header["taxonomy"])
     except (KeyError, TypeError, ValueError) as exc:
         raise MapFormatError(f"{p}: malformed taxonomy in the header ({exc})") from exc
     if taxonomy.num_classes != k:

@@ -84,10 +84,7 @@ class CheckpointMeta:
             "format": FORMAT,
             "version": VERSION,
             "uplam_version": __version__,
-            "classes": [
-                {"name": c.name, "color": list(c.color), "is_thing": c.is_thing}
-                for c in self.taxonomy.classes
-            ],
+            "classes": self.taxonomy.to_records(),
             "network": self.network.model_dump(mode="json"),
             "grouping": self.grouping.model_dump(mode="json"),
             "image_scale": self.image_scale,
@@ -110,9 +107,7 @@ class CheckpointMeta:
                 f"{source}: checkpoint version {data.get('version')!r}; this uplam reads {VERSION}"
             )
         try:
-            taxonomy = ClassTaxonomy.from_specs(
-                (c["name"], c["color"], c["is_thing"]) for c in data["classes"]
-            )
+            taxonomy = ClassTaxonomy.from_records(data["classes"])
             return cls(
                 taxonomy=taxonomy,
                 network=NetworkConfig.model_validate(data["network"]),
