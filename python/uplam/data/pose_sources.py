@@ -23,13 +23,13 @@ project registers them here (e.g. ``kiss-icp``).
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
 from uplam.data.dataset import Dataset, gt_poses
+from uplam.references import import_reference
 
 PoseSource = Callable[[Dataset, str, "Path | None"], np.ndarray]
 
@@ -138,9 +138,8 @@ def resolve_poses(
             f"pose spec {spec!r}: unknown kind {kind!r}; known: {', '.join(table)}"
         ) from None
     if isinstance(fn, str):
-        module_name, _, attr = fn.partition(":")
         try:
-            fn = getattr(importlib.import_module(module_name), attr)
+            fn = import_reference(fn)
         except ImportError as exc:
             raise ImportError(
                 f"pose source {kind!r} could not be imported ({exc}); is its extra installed?"

@@ -10,13 +10,13 @@ through the ``uplam.dataloaders`` entry-point group, or a program calls
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 from uplam.data.dataset import Dataset
+from uplam.references import import_reference
 
 ENTRY_POINT_GROUP = "uplam.dataloaders"
 
@@ -74,9 +74,8 @@ class DataloaderRegistry:
             known = ", ".join(self._loaders) or "none"
             raise KeyError(f"unknown dataloader {name!r}; available: {known}") from None
         if isinstance(ref, str):
-            module_name, _, attr = ref.partition(":")
             try:
-                ref = getattr(importlib.import_module(module_name), attr)
+                ref = import_reference(ref)
             except ImportError as exc:
                 raise ImportError(
                     f"dataloader {name!r} could not be imported ({exc}); "

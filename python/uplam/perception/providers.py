@@ -10,12 +10,12 @@ and the device name. Factories are ``"module:function"`` strings imported only w
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping
 from typing import Protocol
 
 from uplam.data.frame import Frame
 from uplam.data.perception_image import PerceptionImage
+from uplam.references import import_reference
 
 
 class PerceptionProvider(Protocol):
@@ -79,9 +79,8 @@ def resolve_perception(
             f"perception spec {spec!r}: unknown combination {key!r}; known: {', '.join(table)}"
         ) from None
     if isinstance(factory, str):
-        module_name, _, attr = factory.partition(":")
         try:
-            factory = getattr(importlib.import_module(module_name), attr)
+            factory = import_reference(factory)
         except ImportError as exc:
             raise ImportError(
                 f"perception {key!r} needs an optional extra that is not installed ({exc}); "
