@@ -231,6 +231,9 @@ class PanopticGrid:
         timestamp: float,
     ) -> dict[str, int]:
         """(N, 3) points, (4, 4) pose, (N, K) alpha and softmax, (N,) ids -> counts."""
+    def remap_instances(
+        self, remap_from: npt.NDArray[np.int32], remap_to: npt.NDArray[np.int32]
+    ) -> None: ...
     def merge_from(
         self,
         other: PanopticGrid,

@@ -221,18 +221,23 @@ impl PyPanopticGrid {
         remap_from: &Bound<'py, PyAny>,
         remap_to: &Bound<'py, PyAny>,
     ) -> PyResult<()> {
-        let from = validate::array::<i32>(remap_from, "remap_from", &[None], "(L,)")?;
-        let l = from.shape()[0];
-        let to = validate::array::<i32>(remap_to, "remap_to", &[Some(l)], &format!("({l},)"))?;
-        let pairs: Vec<(i32, i32)> = from
-            .as_slice()?
-            .iter()
-            .copied()
-            .zip(to.as_slice()?.iter().copied())
-            .collect();
+        let pairs = remap_pairs(remap_from, remap_to)?;
         let grid = &mut self.inner;
         let src = &other.inner;
         py.detach(|| grid.merge_from(src, &pairs)).map_err(core_err)
+    }
+
+    /// remap_instances(remap_from, remap_to): in the instance layer, landmark id
+    /// remap_from[i] becomes remap_to[i] ((L,) int32 each).
+    fn remap_instances<'py>(
+        &mut self,
+        py: Python<'py>,
+        remap_from: &Bound<'py, PyAny>,
+        remap_to: &Bound<'py, PyAny>,
+    ) -> PyResult<()> {
+        let pairs = remap_pairs(remap_from, remap_to)?;
+        let grid = &mut self.inner;
+        py.detach(|| grid.remap_instances(&pairs)).map_err(core_err)
     }
 
     /// Inclusive (ix_min, iy_min, ix_max, iy_max) of the observed cells, or None.
@@ -401,4 +406,20 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SOFTMAX_CLAMP", uplam_core::grid::quantize::Q_MIN)?;
     m.add("MAX_CELL_COUNT", uplam_core::grid::quantize::MAX_CELL_COUNT)?;
     Ok(())
+}
+
+/// (old, new) landmark id pairs from two (L,) int32 arrays.
+fn remap_pairs(
+    remap_from: &Bound<'_, PyAny>,
+    remap_to: &Bound<'_, PyAny>,
+) -> PyResult<Vec<(i32, i32)>> {
+    let from = validate::array::<i32>(remap_from, "remap_from", &[None], "(L,)")?;
+    let l = from.shape()[0];
+    let to = validate::array::<i32>(remap_to, "remap_to", &[Some(l)], &format!("({l},)"))?;
+    Ok(from
+        .as_slice()?
+        .iter()
+        .copied()
+        .zip(to.as_slice()?.iter().copied())
+        .collect())
 }

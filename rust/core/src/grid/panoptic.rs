@@ -420,22 +420,7 @@ impl PanopticGrid {
     /// or a merged cell would exceed `MAX_CELL_COUNT` measurements.
     pub fn merge_from(&mut self, other: &PanopticGrid, remap: &[(i32, i32)]) -> Result<()> {
         self.check_compatible(other)?;
-        let mut remap = remap.to_vec();
-        remap.sort_unstable();
-        for w in remap.windows(2) {
-            if w[0].0 == w[1].0 {
-                return Err(CoreError::invalid(
-                    "remap",
-                    format!("landmark id {} is renamed twice", w[0].0),
-                ));
-            }
-        }
-        if let Some(bad) = remap.iter().find(|(a, b)| *a <= 0 || *b <= 0) {
-            return Err(CoreError::invalid(
-                "remap",
-                format!("landmark ids must be > 0, got {bad:?}"),
-            ));
-        }
+        let remap = sorted_remap(remap)?;
         let layout = self.layout;
         // read-only pre-check, so that a failure leaves this grid unchanged
         let overflow = other.tiles.par_iter().find_map_any(|src| {
@@ -486,6 +471,22 @@ impl PanopticGrid {
         work.into_par_iter().for_each(|(dst, src)| {
             merge_tile(dst, src, &layout, ts_map, timestamps, remap);
         });
+        Ok(())
+    }
+
+    /// Rename landmark ids in the instance layer with `remap` (pairs `(old, new)`; ids not
+    /// listed keep their value), e.g. after the landmark table was consolidated. A cell keeps
+    /// one id, so renaming several ids to one never needs a choice. Fails without changing
+    /// the grid when `remap` is malformed.
+    pub fn remap_instances(&mut self, remap: &[(i32, i32)]) -> Result<()> {
+        let remap = sorted_remap(remap)?;
+        if remap.is_empty() {
+            return Ok(());
+        }
+        let remap = &remap;
+        self.tiles
+            .par_iter_mut()
+            .for_each(|tile| tile.rename_instances(|id| remap_id(remap, id)));
         Ok(())
     }
 
@@ -837,6 +838,27 @@ impl PanopticGrid {
         }
         Ok(grid)
     }
+}
+
+/// `remap` sorted by old id, checked: every old id once, all ids > 0.
+fn sorted_remap(remap: &[(i32, i32)]) -> Result<Vec<(i32, i32)>> {
+    let mut remap = remap.to_vec();
+    remap.sort_unstable();
+    for w in remap.windows(2) {
+        if w[0].0 == w[1].0 {
+            return Err(CoreError::invalid(
+                "remap",
+                format!("landmark id {} is renamed twice", w[0].0),
+            ));
+        }
+    }
+    if let Some(bad) = remap.iter().find(|(a, b)| *a <= 0 || *b <= 0) {
+        return Err(CoreError::invalid(
+            "remap",
+            format!("landmark ids must be > 0, got {bad:?}"),
+        ));
+    }
+    Ok(remap)
 }
 
 fn remap_id(remap: &[(i32, i32)], id: i32) -> i32 {

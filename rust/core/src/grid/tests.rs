@@ -623,3 +623,23 @@ fn large_frames_equal_the_point_by_point_definition() {
         assert_eq!(g.raw(), want);
     }
 }
+
+#[test]
+fn remap_instances_renames_only_the_listed_ids() {
+    let mut g = PanopticGrid::new(params(2));
+    for (x, id) in [(0.1f32, 3), (1.1, 5), (2.1, 7), (3.1, 0)] {
+        let mut f = one_point_frame([x, 0.0, 0.0], &[2.0, 1.0], 0.0);
+        f.instances = vec![id];
+        g.integrate(&f.input()).unwrap();
+    }
+    let before = g.raw();
+    g.remap_instances(&[(5, 3), (7, 1)]).unwrap();
+    let after = g.raw();
+    assert_eq!(after.instances, vec![3, 3, 1, 0]);
+    assert_eq!(after.counts, before.counts);
+    assert_eq!(after.evidence, before.evidence);
+    // malformed: nothing changes
+    assert!(g.remap_instances(&[(3, 2), (3, 4)]).is_err());
+    assert!(g.remap_instances(&[(3, 0)]).is_err());
+    assert_eq!(g.raw().instances, vec![3, 3, 1, 0]);
+}

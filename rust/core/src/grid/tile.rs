@@ -179,6 +179,13 @@ impl Tile {
         }
     }
 
+    /// Replace every stored landmark id by `rename(id)` (the cells stay sorted).
+    pub fn rename_instances(&mut self, rename: impl Fn(i32) -> i32) {
+        for entry in &mut self.instances {
+            entry.1 = rename(entry.1);
+        }
+    }
+
     pub fn instances(&self) -> &[(u32, i32)] {
         &self.instances
     }
