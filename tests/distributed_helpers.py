@@ -167,7 +167,8 @@ LOADER = "distributed_helpers:FleetDriveLoader"
 # references ---------------------------------------------------------------------------------
 def reference_map(datasets, config):
     """Single-process reference: one MapBuilder per drive over all its frames, the drives'
-    maps merged in order with PanopticMap.merge."""
+    maps merged in order with PanopticMap.merge, landmarks then consolidated (as
+    MapBuilder.final_map) unless the config turns that off."""
     from uplam.mapping import MapBuilder
 
     merged = None
@@ -176,6 +177,8 @@ def reference_map(datasets, config):
         for i in range(len(ds)):
             builder.integrate(ds[i])
         merged = builder.map if merged is None else merged.merge(builder.map)
+    if merged is not None and (config is None or config.landmarks.consolidate):
+        merged = merged.consolidate_landmarks()
     return merged
 
 

@@ -147,7 +147,7 @@ def test_poses_given_with_the_drive(drive):
     builder = MapBuilder(cfg)
     for i in range(2, 6):
         builder.integrate(ds[i], pose_world_vehicle=shifted[i])
-    assert_same_map(builder.map, result.map, same_ids=True)
+    assert_same_map(builder.final_map(), result.map, same_ids=True)
 
 
 def _table(rows):

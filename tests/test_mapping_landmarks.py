@@ -10,7 +10,13 @@ from uplam import UplamConfig
 from uplam.data import Frame
 from uplam.geometry import se3_from_se2
 from uplam.mapping import AssociationCounts, AugmentedPoints, LandmarkTracker, MapBuilder
-from uplam.mapping.landmarks import FrameInstance, LandmarkData, extract_instances, merge_landmarks
+from uplam.mapping.landmarks import (
+    FrameInstance,
+    LandmarkData,
+    consolidate_landmarks,
+    extract_instances,
+    merge_landmarks,
+)
 
 THINGS = (2, 3)
 
@@ -200,3 +206,112 @@ def test_merge_keeps_distinct_landmarks_apart():
     np.testing.assert_allclose(merged.centers[0], [0.15, 0, 0])
     assert merged.observations.tolist() == [2, 1, 1, 1]
     assert merged.class_ids.tolist() == [2, 3, 3, 2]
+
+
+def _landmarks(ids, classes, centers, n=10, observations=None):
+    c = np.asarray(centers, float).reshape(-1, 3)
+    obs = np.ones(len(ids), np.int64) if observations is None else observations
+    return LandmarkData(
+        np.asarray(ids, np.int64),
+        np.asarray(classes, np.uint8),
+        c * np.asarray(n, float).reshape(-1, 1),
+        np.broadcast_to(np.asarray(n, np.int64), (len(ids),)).copy(),
+        np.asarray(obs, np.int64),
+    )
+
+
+def reference_consolidation(data, radius):
+    """Plain reference: the landmarks one at a time, in id order, merged with merge_landmarks."""
+    acc, target = LandmarkData.empty(), {}
+    for i in range(len(data)):
+        one = LandmarkData(
+            np.array([1], np.int64),
+            data.class_ids[i : i + 1],
+            data.point_sums[i : i + 1],
+            data.num_points[i : i + 1],
+            data.observations[i : i + 1],
+        )
+        acc, _, new = merge_landmarks(acc, one, radius)
+        target[int(data.ids[i])] = int(new[0])
+    return acc, target
+
+
+def test_consolidation_joins_the_fragments_of_one_track():
+    # a sign seen three times with breaks (ids 1, 3, 6), a light next to it, another sign 2 m
+    # away (ids 2, 5), a light fragment 0.6 m off its light (kept apart)
+    data = _landmarks(
+        [1, 2, 3, 4, 5, 6, 7],
+        [2, 2, 2, 3, 2, 2, 3],
+        [[0, 0, 2], [2, 0, 2], [0.1, 0, 2], [0.2, 0, 2], [2.05, 0, 2], [0.05, 0.1, 2], [0.8, 0, 2]],
+        n=[10, 20, 30, 10, 10, 40, 10],
+        observations=np.array([1, 2, 3, 1, 1, 4, 1]),
+    )
+    out, old, new = consolidate_landmarks(data, 0.5)
+    assert dict(zip(old.tolist(), new.tolist(), strict=True)) == {
+        1: 1, 2: 2, 3: 1, 4: 3, 5: 2, 6: 1, 7: 4
+    }  # fmt: skip
+    assert out.ids.tolist() == [1, 2, 3, 4]
+    assert out.class_ids.tolist() == [2, 2, 3, 3]
+    assert out.num_points.tolist() == [80, 30, 10, 10]
+    assert out.observations.tolist() == [8, 3, 1, 1]
+    np.testing.assert_allclose(out.centers[0], [(0.1 * 30 + 0.05 * 40) / 80, 0.05, 2.0])
+    ref, target = reference_consolidation(data, 0.5)
+    assert target == dict(zip(old.tolist(), new.tolist(), strict=True))
+    np.testing.assert_allclose(ref.point_sums, out.point_sums, rtol=1e-12)
+
+
+def test_consolidation_of_nothing_and_bad_radius():
+    out, old, new = consolidate_landmarks(LandmarkData.empty(), 0.5)
+    assert len(out) == 0 and old.size == 0 and new.size == 0
+    with pytest.raises(ValueError, match="radius_m"):
+        consolidate_landmarks(LandmarkData.empty(), 0.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_consolidation_matches_the_sequential_merge_reference(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 60))
+    # clusters of fragments (spread ~0.2 m) around a few objects, two classes
+    objects = rng.uniform(-3, 3, (max(1, n // 4), 3))
+    pick = rng.integers(0, objects.shape[0], n)
+    centers = objects[pick] + rng.normal(0, 0.2, (n, 3))
+    classes = rng.integers(2, 4, n)
+    counts = rng.integers(1, 50, n)
+    data = _landmarks(np.sort(rng.choice(1000, n, replace=False)) + 1, classes, centers, counts)
+    out, old, new = consolidate_landmarks(data, 0.5)
+    ref, target = reference_consolidation(data, 0.5)
+    assert dict(zip(old.tolist(), new.tolist(), strict=True)) == target
+    np.testing.assert_array_equal(out.ids, ref.ids)
+    np.testing.assert_array_equal(out.class_ids, ref.class_ids)
+    np.testing.assert_array_equal(out.num_points, ref.num_points)
+    np.testing.assert_array_equal(out.observations, ref.observations)
+    np.testing.assert_allclose(out.point_sums, ref.point_sums, rtol=1e-12, atol=1e-12)
+    # nothing lost; every landmark keeps its class
+    assert out.num_points.sum() == data.num_points.sum()
+    assert np.all(out.class_ids[new - 1] == data.class_ids)
+
+
+def test_final_map_renames_the_instance_layer_and_keeps_the_cells():
+    rng = np.random.default_rng(4)
+    # the vehicle moves 0.2 m per frame; the sign is missed in the middle frame: two tracks
+    (f0, p0), (f1, p1) = sign_frames(2, rng, drive=0.2)
+    ground_only = Frame(5, 0.5, f0.points[:3000], f0.calibration, perception=f0.perception)
+    frames = [(f0, p0), (ground_only, p0), (f1, p1)]
+    b = MapBuilder()
+    for f, pose in frames:
+        b.integrate(f, None, pose)
+    raw = b.map
+    assert raw.landmarks.ids.tolist() == [1, 2]
+    final = b.final_map()
+    assert final.landmarks.ids.tolist() == [1]
+    assert final.landmarks.observations.tolist() == [2]
+    r0, r1 = raw.layers(), final.layers()
+    assert set(np.unique(r0.instances).tolist()) == {0, 1, 2}
+    np.testing.assert_array_equal(r1.instances, np.where(r0.instances > 0, 1, 0))
+    np.testing.assert_array_equal(r1.classes, r0.classes)
+    np.testing.assert_array_equal(r1.counts, r0.counts)
+    assert b.map.landmarks.ids.tolist() == [1, 2]  # the builder keeps the tracker's ids
+    off = MapBuilder(UplamConfig.model_validate({"landmarks": {"consolidate": False}}))
+    for f, pose in frames:
+        off.integrate(f, None, pose)
+    assert off.final_map().landmarks.ids.tolist() == [1, 2]

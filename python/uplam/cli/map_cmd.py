@@ -233,7 +233,7 @@ def map_command(
     bar.close()
     elapsed = time.perf_counter() - t0
 
-    panoptic_map = builder.map
+    panoptic_map = builder.final_map()
     chosen = cfg.mapping.method
     files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
     window = panoptic_map.window()

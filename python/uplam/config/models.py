@@ -53,6 +53,11 @@ class LandmarkConfig(ConfigModel):
     mad_factor: float = Field(1.5, gt=0, description="reject |range - median| > factor * MAD")
     min_points: int = Field(10, ge=1, description="drop instances with fewer points left")
     track_radius_m: float = Field(0.5, gt=0, description="same-class association radius")
+    consolidate: bool = Field(
+        True,
+        description="after building, landmarks of one class within track_radius_m are one "
+        "(re-joins tracks broken by missed detections)",
+    )
 
 
 class LocalizationConfig(ConfigModel):

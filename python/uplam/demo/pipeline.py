@@ -177,7 +177,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
         builder.integrate(_frame(mapping_drive, sim))
         if i % every == 0 and sim.perception is not None:
             perception_eval.add_perception(sim.perception, sim.classes, sim.instances)
-    panoptic_map = builder.map
+    panoptic_map = builder.final_map()
     stop()
 
     # 2. mapping metrics per aggregator

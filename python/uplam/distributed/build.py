@@ -18,9 +18,10 @@ The build, for drives ``D1 .. Dn`` and a cluster (or this process):
 Deterministic: the cells are bit-identical to those of one ``MapBuilder`` per drive merged
 in order (fixed-point sums; any partitioning, any number of workers), and so is the landmark
 table (tracks continued across chunk borders; ids by first appearance; point sums up to
-float64 rounding). The instance layer keeps, per cell, the smallest id among the landmarks
-hitting it, decided per partial map before renaming: in a cell hit by two landmarks it can
-name the other one than a single-process build does.
+float64 rounding), then consolidated as :meth:`uplam.mapping.MapBuilder.final_map` does
+when ``landmarks.consolidate`` is on. The instance layer keeps, per cell, the smallest id
+among the landmarks hitting it, decided per partial map before renaming: in a cell hit by
+two landmarks it can name the other one than a single-process build does.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ from uplam.distributed.partial import (
     select_block_file,
     summarize,
 )
-from uplam.mapping.landmarks import LandmarkData
+from uplam.mapping.landmarks import LandmarkData, consolidate_landmarks
 from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
 
 
@@ -259,6 +260,10 @@ class _Job:
         landmarks, remaps = merge_landmark_tables(
             [s.landmark_part() for s in summaries], cfg.landmarks.track_radius_m
         )
+        if cfg.landmarks.consolidate:
+            # as MapBuilder.final_map: one landmark per object, tracks broken by misses re-joined
+            landmarks, old, new = consolidate_landmarks(landmarks, cfg.landmarks.track_radius_m)
+            remaps = [r.then(LandmarkRemap(old, new)) for r in remaps]
         touching: dict[tuple[int, int], list[int]] = {}
         for s in summaries:
             for bx, by in s.blocks:

@@ -73,6 +73,10 @@ class LandmarkRemap:
         a = np.asarray(ids, np.int32)
         return cls(a.copy(), a.copy())
 
+    def then(self, second: LandmarkRemap) -> LandmarkRemap:
+        """This renaming followed by ``second`` (which must know every id this one yields)."""
+        return LandmarkRemap(self.old.copy(), second.apply(self.new))
+
     def apply(self, instances: np.ndarray) -> np.ndarray:
         """``instances`` (M,) int32 with every non-zero id renamed; an id the remap does not
         know raises ValueError."""

@@ -153,6 +153,14 @@ class MapBuilder:
             track_radius_m=self.config.landmarks.track_radius_m,
         )
 
+    def final_map(self) -> PanopticMap:
+        """The map of the drive as ``uplam map`` and ``uplam demo`` write it: :attr:`map` with
+        its landmarks consolidated (:meth:`PanopticMap.consolidate_landmarks`) when
+        ``config.landmarks.consolidate`` (the default). :attr:`map` keeps the tracker's ids,
+        which :meth:`integrate` continues from."""
+        snapshot = self.map
+        return snapshot.consolidate_landmarks() if self.config.landmarks.consolidate else snapshot
+
     def integrate(
         self,
         frame: Frame,

@@ -279,6 +279,83 @@ class LandmarkAccumulator:
         )
 
 
+def consolidate_landmarks(
+    data: LandmarkData, radius_m: float
+) -> tuple[LandmarkData, np.ndarray, np.ndarray]:
+    """One landmark per physical object: fragments of a track re-associated.
+
+    Frame-to-frame tracking (SPEC 3) starts a new id whenever an instance was not kept in
+    the previous frame (a missed detection, fewer than ``min_points`` points far away), so
+    one sign seen on and off gets several ids with centers a few centimeters apart. This
+    applies :meth:`PanopticMap.merge`'s rule within one table: landmarks in increasing id
+    order, each joins the landmark so far of the same class whose center (the mean of its
+    points so far, world frame) is nearest within ``radius_m`` (3D; ties: the lower id), or
+    starts a new one. Sums, point counts and observations add; new ids are 1, 2, 3, ... in
+    order of first appearance. Deterministic.
+
+    Returns the consolidated data and the renaming ``(remap_from, remap_to)`` of every old id
+    (int32 arrays) for the instance layer.
+    """
+    if not (np.isfinite(radius_m) and radius_m > 0):
+        raise ValueError(f"radius_m: must be > 0 meters, got {radius_m}")
+    n = len(data)
+    if n == 0:
+        return LandmarkData.empty(), np.zeros(0, np.int32), np.zeros(0, np.int32)
+    sums: list[np.ndarray] = []
+    points: list[int] = []
+    observations: list[int] = []
+    classes: list[int] = []
+    # spatial hash of the current centers, cells of radius_m, so a query reads 27 cells
+    buckets: dict[tuple[int, int, int, int], list[int]] = {}
+    keys: list[tuple[int, int, int, int]] = []
+    target = np.zeros(n, np.int64)
+
+    def key_of(center: np.ndarray, class_id: int) -> tuple[int, int, int, int]:
+        c = np.floor(center / radius_m).astype(np.int64)
+        return (class_id, int(c[0]), int(c[1]), int(c[2]))
+
+    for i in range(n):
+        class_id = int(data.class_ids[i])
+        center = data.point_sums[i] / data.num_points[i]
+        kc, kx, ky, kz = key_of(center, class_id)
+        best, best_d = -1, np.inf
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dz in (-1, 0, 1):
+                    for c in buckets.get((kc, kx + dx, ky + dy, kz + dz), ()):
+                        d = float(np.sqrt(((sums[c] / points[c] - center) ** 2).sum()))
+                        if d <= radius_m and (d < best_d or (d == best_d and c < best)):
+                            best, best_d = c, d
+        if best < 0:
+            best = len(sums)
+            sums.append(data.point_sums[i].astype(np.float64).copy())
+            points.append(int(data.num_points[i]))
+            observations.append(int(data.observations[i]))
+            classes.append(class_id)
+            keys.append(key_of(center, class_id))
+            buckets.setdefault(keys[best], []).append(best)
+        else:
+            sums[best] = sums[best] + data.point_sums[i]
+            points[best] += int(data.num_points[i])
+            observations[best] += int(data.observations[i])
+            moved = key_of(sums[best] / points[best], class_id)
+            if moved != keys[best]:
+                buckets[keys[best]].remove(best)
+                buckets.setdefault(moved, []).append(best)
+                keys[best] = moved
+        target[i] = best + 1
+    out = LandmarkData(
+        ids=np.arange(1, len(sums) + 1, dtype=np.int64),
+        class_ids=np.array(classes, np.uint8),
+        point_sums=np.array(sums, np.float64).reshape(-1, 3),
+        num_points=np.array(points, np.int64),
+        observations=np.array(observations, np.int64),
+    )
+    if max(int(data.ids.max()), len(sums)) > np.iinfo(np.int32).max:
+        raise ValueError("landmark ids exceed int32, the instance layer's type")
+    return out, data.ids.astype(np.int32), target.astype(np.int32)
+
+
 def merge_landmarks(
     a: LandmarkData, b: LandmarkData, radius_m: float
 ) -> tuple[LandmarkData, np.ndarray, np.ndarray]:

@@ -27,7 +27,7 @@ from uplam._validation import readonly
 from uplam.classes import ClassTaxonomy
 from uplam.data.landmarks import LandmarkTable
 from uplam.geometry.grid import GridWindow
-from uplam.mapping.landmarks import LandmarkData, merge_landmarks
+from uplam.mapping.landmarks import LandmarkData, consolidate_landmarks, merge_landmarks
 
 Method = Literal["evidential", "log-odds-softmax", "latest"]
 METHODS: tuple[str, ...] = ("evidential", "log-odds-softmax", "latest")
@@ -328,6 +328,21 @@ class PanopticMap:
         landmarks, remap_from, remap_to = merge_landmarks(self._landmarks, other._landmarks, radius)
         grid = self._grid.copy()
         grid.merge_from(other._grid, remap_from, remap_to)
+        return PanopticMap(grid, self._taxonomy, landmarks, track_radius_m=self._track_radius_m)
+
+    def consolidate_landmarks(self, radius_m: float | None = None) -> PanopticMap:
+        """This map with one landmark per object (this map stays unchanged).
+
+        Landmarks of the same class whose centers lie within ``radius_m`` (default
+        :attr:`track_radius_m`) become one, as :meth:`merge` re-associates two maps'
+        landmarks (:func:`uplam.mapping.landmarks.consolidate_landmarks`); ids are renumbered
+        1, 2, 3, ... in order of first appearance and renamed in the instance layer. Cells
+        are otherwise unchanged.
+        """
+        radius = self._track_radius_m if radius_m is None else float(radius_m)
+        landmarks, remap_from, remap_to = consolidate_landmarks(self._landmarks, radius)
+        grid = self._grid.copy()
+        grid.remap_instances(remap_from, remap_to)
         return PanopticMap(grid, self._taxonomy, landmarks, track_radius_m=self._track_radius_m)
 
     # files ----------------------------------------------------------------------------------
