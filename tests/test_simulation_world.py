@@ -108,13 +108,17 @@ def test_ground_truth_map(town):
         assert np.all(gt.classes[cells] == lm.class_id)
         rows, cols, _ = gt.window.rows_cols(lm.center[None, :2])
         assert gt.instances[rows[0], cols[0]] == lm.id
-        # footprint: the plate grown by the margin, at least two cells thick
-        _, _, half_depth, half_width, _, _, _ = lm.box
-        thickness = 2 * (half_depth + FOOTPRINT_MARGIN_M)
-        assert thickness >= 2 * res
-        fr, _ = landmark_footprint(gt.window, lm)
-        assert cells.sum() >= 2 * (2 * half_width / res) * 0.9
+        # footprint: the cells the plate's projection touches, at least as long as the plate
+        # and (for the exact projection) at most one cell more than its extent each way
+        _, _, half_depth, half_width, yaw, _, _ = lm.box
+        fr, fc = landmark_footprint(gt.window, lm)
+        assert cells.sum() >= (2 * half_width / res) * 0.9
         assert len(fr) >= cells.sum()
+        if FOOTPRINT_MARGIN_M == 0.0:
+            c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+            ext_x = 2 * (half_depth * c + half_width * s)
+            ext_y = 2 * (half_depth * s + half_width * c)
+            assert np.ptp(fc) + 1 <= ext_x / res + 2 and np.ptp(fr) + 1 <= ext_y / res + 2
 
 
 def test_taxonomy_matches_paper():
