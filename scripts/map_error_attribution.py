@@ -8,12 +8,14 @@ columns score the same map over a subset of its cells: those with at least two m
 and those with ``u~ < 0.5``.
 
 Usage: ``python scripts/map_error_attribution.py [--seed 0] [--variants default,range_20m]``.
-Prints one markdown row per variant (about one minute each on 2 cores).
+Prints one markdown row per variant (about one minute each on 2 cores, two for 128 beams).
+The ``lidar_os1_*`` variants swap the KITTI-like HDL-64E for the paper's sensor family.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from typing import Any
 
@@ -32,6 +34,7 @@ NO_PERTURBATIONS = {
     "landmark_miss_probability": 0.0,
     "leak_px": 0,
 }
+OUSTER_OS1 = {"fov_up_rad": math.radians(22.5), "fov_down_rad": math.radians(-22.5)}
 VARIANTS: dict[str, dict[str, Any]] = {
     "default": {},
     "no_false_detections": {"simulation": {"perception": {"false_detections_per_frame": 0.0}}},
@@ -39,6 +42,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "no_score_noise": {"simulation": {"perception": {"score_noise": 0.0}}},
     "range_20m": {"association": {"max_range_m": 20.0}},
     "no_perturbations": {"simulation": {"perception": NO_PERTURBATIONS}},
+    # the paper's sensor family instead of KITTI's HDL-64E (+2.0 .. -24.8 deg): Ouster OS1,
+    # +-22.5 deg, 64 or 128 beams (the paper's car has a 128-beam Ouster)
+    "lidar_os1_64": {"simulation": {"lidar": OUSTER_OS1}},
+    "lidar_os1_128": {"simulation": {"lidar": {**OUSTER_OS1, "beams": 128}}},
 }
 
 
