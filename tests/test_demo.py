@@ -97,6 +97,13 @@ def test_quick_demo_details(quick_run):
     assert d["particle_replay_max_deviation"] < 1e-9  # the replay reproduces the run
     assert d["counts"]["mapping_frames"] == d["counts"]["localization_frames"] == 60
     assert set(d["perception"]["iou"]) == CLASSES
+    subsets = d["mapping_cell_subsets"]
+    assert set(subsets) == {"evidential", "log_odds_softmax", "latest"}
+    for entry in subsets.values():
+        assert set(entry) == {"count>=2", "u~<0.5"}
+        assert all(0.0 <= v["share"] <= 1.0 and v["cells"] >= 0 for v in entry.values())
+    report = (out / "report.md").read_text()
+    assert "over the cells measured at least twice" in report
 
 
 def test_shared_variants_follow_the_configuration():

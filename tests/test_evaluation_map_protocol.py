@@ -74,3 +74,26 @@ def test_footprint_coverage_of_a_sparse_instance():
         footprint_coverage(layers.instances, layers.counts, gt.window, gt, 2).to_dict()["landmarks"]
         == 0
     )
+
+
+def test_subset_mious_separate_cells_seen_once_and_uncertain_cells():
+    from uplam.evaluation.map_scores import subset_mious
+
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    observed = layers.counts > 0
+    layers.counts[observed] = 3
+    layers.uncertainty[observed] = 0.1
+    layers.classes[:5] = 1  # wrong cells, seen once and uncertain
+    layers.counts[:5][observed[:5]] = 1
+    layers.uncertainty[:5][observed[:5]] = 0.9
+    whole = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY).miou
+    seen_twice, confident = subset_mious(layers, gt.window, gt, PAPER_TAXONOMY)
+    assert whole < 1.0
+    assert seen_twice.name == "count>=2" and confident.name == "u~<0.5"
+    n_wrong = int(np.count_nonzero(observed[:5]))
+    for sub in (seen_twice, confident):
+        assert sub.miou == 1.0  # only the right cells are left
+        assert sub.cells == int(observed.sum()) - n_wrong
+        assert sub.share == pytest.approx(sub.cells / int(observed.sum()))
+    assert seen_twice.to_dict()["miou"] == 100.0

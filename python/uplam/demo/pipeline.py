@@ -32,7 +32,7 @@ from uplam.config.models import UplamConfig
 from uplam.data.frame import Frame
 from uplam.demo.variants import shared_variants, variant_configs
 from uplam.evaluation.instances import footprint_coverage
-from uplam.evaluation.map_scores import MapScores, evaluate_map
+from uplam.evaluation.map_scores import MapScores, SubsetMIoU, evaluate_map, subset_mious
 from uplam.evaluation.perception import PerceptionEvaluator, PerceptionScores
 from uplam.geometry.poses import compose_se2, se2_from_se3
 from uplam.localization.filter import ParticleFilter
@@ -99,7 +99,9 @@ class DemoResult:
 
     config: the resolved configuration; mapping: key of :data:`METHODS` -> scores;
     perception: pixel scores of the mapping drive's perception; instance_coverage: per thing
-    class, how the evidential map's instance layer covers the ground-truth footprints; runs:
+    class, how the evidential map's instance layer covers the ground-truth footprints;
+    mapping_subsets: per aggregator the mIoU over the cells seen at least twice and over
+    those with u~ < 0.5 (:func:`uplam.evaluation.map_scores.subset_mious`); runs:
     variant -> one run per seed (shared variants hold the same objects); shared: variant ->
     the variant whose runs it reuses (itself when run on its own); timings: stage -> wall
     seconds.
@@ -117,6 +119,7 @@ class DemoResult:
     particle_snapshots: dict[int, np.ndarray]
     replay_max_deviation: float
     instance_coverage: dict[str, dict[str, object]] = field(default_factory=dict)
+    mapping_subsets: dict[str, list[SubsetMIoU]] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
 
@@ -185,6 +188,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
     gt = mapping_drive.gt_map
     mapping: dict[str, MapScores] = {}
     coverage: dict[str, dict[str, object]] = {}
+    subsets: dict[str, list[SubsetMIoU]] = {}
     for key, method in tqdm(METHODS.items(), desc="evaluate maps", unit="map", disable=bar):
         layers = panoptic_map.layers(method, probabilities=False)
         if key == "evidential":
@@ -203,6 +207,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
             uece_bins=config.evaluation.uece_bins,
             match_iou=config.evaluation.pq_match_iou,
         )
+        subsets[key] = subset_mious(layers, layers.window, gt, taxonomy)
     stop()
 
     # 3. localization drive -> local maps, built once
@@ -259,6 +264,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
         particle_snapshots=snapshots,
         replay_max_deviation=deviation,
         instance_coverage=coverage,
+        mapping_subsets=subsets,
         timings=timings,
         counts={
             "mapping_frames": len(mapping_drive),

@@ -93,6 +93,10 @@ def build_details(result: DemoResult) -> dict[str, Any]:
         "mapping_full": {k: v.to_dict() for k, v in result.mapping.items()},
         "perception": result.perception.to_dict(),
         "instance_footprint_coverage": result.instance_coverage,
+        "mapping_cell_subsets": {
+            key: {sub.name: sub.to_dict() for sub in subs}
+            for key, subs in result.mapping_subsets.items()
+        },
         "shared_runs": {k: v for k, v in result.shared.items() if k != v},
         "localization_per_seed": per_seed,
         "particle_replay_max_deviation": result.replay_max_deviation,
@@ -306,6 +310,27 @@ def _shared_note(result: DemoResult) -> str:
     )
 
 
+def _subsets_note(details: dict[str, Any]) -> str:
+    """One sentence under Table III: mIoU over the cells seen twice or more / with u~ < 0.5."""
+    parts = []
+    for key, label in (("evidential", "evidential"), ("log_odds_softmax", "log-odds-softmax")):
+        subs = details.get("mapping_cell_subsets", {}).get(key, {})
+        if not subs:
+            continue
+        text = ", ".join(
+            f"{_f(v['miou'])} % over {name.replace('>=', ' >= ').replace('<', ' < ')} "
+            f"({100 * v['share']:.0f} % of the cells)"
+            for name, v in subs.items()
+        )
+        parts.append(f"{label} {text}")
+    if not parts:
+        return ""
+    return (
+        "Diagnostic (not a table of the paper): mIoU of the same maps over the cells measured "
+        "at least twice and over those with u~ < 0.5: " + "; ".join(parts) + "."
+    )
+
+
 def render_report(
     result: DemoResult,
     metrics: dict[str, Any],
@@ -345,6 +370,8 @@ def render_report(
     }
     for (title, head, rows), (_, kind) in zip(all_tables(metrics, details), TABLES, strict=True):
         lines += [f"## {title}", "", _markdown_table(head, rows), ""]
+        if kind == "mapping":
+            lines += [_subsets_note(details), ""]
         fig = figs.get(kind)
         if fig is not None:
             lines += [f"![{fig[1]}]({FIGURES[fig[0]]})", ""]

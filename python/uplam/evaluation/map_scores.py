@@ -156,3 +156,52 @@ def evaluate_map(
         for k in taxonomy.thing_ids
     }
     return MapScores(taxonomy, semantic, panoptic, centers, curve)
+
+
+@dataclass(frozen=True)
+class SubsetMIoU:
+    """mIoU (fraction) over the evaluated cells that pass a filter, and their share."""
+
+    name: str
+    miou: float
+    cells: int
+    share: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "miou": None if np.isnan(self.miou) else round(100.0 * self.miou, 4),
+            "cells": self.cells,
+            "share": round(self.share, 6),
+        }
+
+
+def subset_mious(
+    layers: MapLayersLike,
+    window: GridWindow,
+    ground_truth: GroundTruthMap,
+    taxonomy: ClassTaxonomy,
+    *,
+    min_count: int = 2,
+    max_uncertainty: float = 0.5,
+) -> list[SubsetMIoU]:
+    """The map's mIoU over two subsets of the evaluated cells: those with at least
+    ``min_count`` measurements, and those with ``u~ < max_uncertainty``.
+
+    A diagnostic, not a SPEC 5 metric: it says whether the errors of a map sit in the cells
+    it saw once or marked uncertain (share = subset cells / evaluated cells).
+    """
+    gw = ground_truth.window
+    classes = align_to_window(layers.classes, window, gw, VOID_ID)
+    counts = align_to_window(layers.counts, window, gw, 0)
+    uncertainty = align_to_window(layers.uncertainty, window, gw, 1.0)
+    evaluate = (counts > 0) & ground_truth.known
+    total = int(evaluate.sum())
+    out = []
+    for name, keep in (
+        (f"count>={min_count}", counts >= min_count),
+        (f"u~<{max_uncertainty:g}", uncertainty < max_uncertainty),
+    ):
+        sub = semantic_iou(classes, ground_truth.classes, evaluate & keep, taxonomy.num_classes)
+        share = sub.evaluated_cells / total if total else 0.0
+        out.append(SubsetMIoU(name, sub.miou, sub.evaluated_cells, share))
+    return out
