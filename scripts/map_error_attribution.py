@@ -20,7 +20,6 @@ import time
 from typing import Any
 
 from uplam.config import UplamConfig
-from uplam.data.frame import Frame
 from uplam.demo import demo_config
 from uplam.evaluation.map_scores import evaluate_map
 from uplam.evaluation.semantic import semantic_iou
@@ -57,18 +56,6 @@ def _update(data: dict[str, Any], changes: dict[str, Any]) -> None:
             data[key] = value
 
 
-def _frame(drive: SyntheticDrive, index: int) -> Frame:
-    sim = drive.simulate(index, rgb=False)
-    return Frame(
-        index=index,
-        timestamp=float(drive.trajectory.timestamps[index]),
-        points=sim.scan.points,
-        calibration=drive.calibration,
-        perception={drive.camera.name: sim.perception} if sim.perception is not None else {},
-        pose_world_vehicle=drive.trajectory.poses[index],
-    )
-
-
 def score(seed: int, changes: dict[str, Any]) -> dict[str, Any]:
     """Build the variant's map and score it; IoU values in percent."""
     data = demo_config(UplamConfig(), seed=seed).model_dump(mode="json")
@@ -78,7 +65,7 @@ def score(seed: int, changes: dict[str, Any]) -> dict[str, Any]:
     drive = SyntheticDrive(cfg)
     builder = MapBuilder(cfg)
     for i in range(len(drive)):
-        builder.integrate(_frame(drive, i))
+        builder.integrate(drive.frame_of(drive.simulate(i, rgb=False)))
     panoptic_map = builder.final_map()
     gt, taxonomy = drive.gt_map, cfg.taxonomy()
     layers = panoptic_map.layers("evidential", probabilities=False)

@@ -40,7 +40,7 @@ from uplam.localization.localizer import LocalizationRun, Localizer
 from uplam.localization.maps import GlobalMap, LocalMap
 from uplam.localization.odometry import simulate_odometry
 from uplam.mapping import MapBuilder, PanopticMap, build_local_map
-from uplam.simulation import SimulatedFrame, SyntheticDrive
+from uplam.simulation import SyntheticDrive
 
 METHODS: dict[str, str] = {
     "evidential": "evidential",
@@ -124,19 +124,6 @@ class DemoResult:
     counts: dict[str, int] = field(default_factory=dict)
 
 
-def _frame(drive: SyntheticDrive, sim: SimulatedFrame) -> Frame:
-    """``drive[i]`` without the RGB image (the demo uses the perception, not the image)."""
-    name = drive.camera.name
-    return Frame(
-        index=sim.index,
-        timestamp=float(drive.trajectory.timestamps[sim.index]),
-        points=sim.scan.points,
-        calibration=drive.calibration,
-        perception={name: sim.perception} if sim.perception is not None else {},
-        pose_world_vehicle=drive.trajectory.poses[sim.index],
-    )
-
-
 def _stub(frame: Frame) -> Frame:
     return Frame(
         index=frame.index,
@@ -177,7 +164,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
     every = config.demo.perception_every
     for i in tqdm(range(len(mapping_drive)), desc="mapping drive", unit="frame", disable=bar):
         sim = mapping_drive.simulate(i, rgb=False)
-        builder.integrate(_frame(mapping_drive, sim))
+        builder.integrate(mapping_drive.frame_of(sim))
         if i % every == 0 and sim.perception is not None:
             perception_eval.add_perception(sim.perception, sim.classes, sim.instances)
     panoptic_map = builder.final_map()
@@ -218,7 +205,7 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
     for i in tqdm(
         range(len(localization_drive)), desc="localization drive", unit="frame", disable=bar
     ):
-        frame = _frame(localization_drive, localization_drive.simulate(i, rgb=False))
+        frame = localization_drive.frame_of(localization_drive.simulate(i, rgb=False))
         local_maps.append(LocalMap.from_panoptic_map(build_local_map(frame, None, config), method))
         stubs.append(_stub(frame))
     loc_poses = localization_drive.gt_poses

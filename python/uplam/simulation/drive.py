@@ -190,7 +190,11 @@ class SyntheticDrive:
         return self._last
 
     def __getitem__(self, index: int) -> Frame:
-        sim = self.simulate(index)
+        return self.frame_of(self.simulate(index))
+
+    def frame_of(self, sim: SimulatedFrame) -> Frame:
+        """The :class:`Frame` of a simulated frame (no images when it was simulated with
+        ``rgb=False``, no perception with ``perception=False``)."""
         name = self.camera.name
         return Frame(
             index=sim.index,
