@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from uplam.localization import score_particles
+
 VOID = 255
 
 
@@ -103,3 +105,36 @@ def reference_scores(
         out["compared"].append(int(comp.sum()))
         out["matched"].append(matched if use_instances else 0)
     return {key: np.array(v) for key, v in out.items()}
+
+
+def assert_scores_match_reference(gmap, local, particles, opts, k):
+    """``score_particles`` with ``opts`` equals :func:`reference_scores` on the same scene;
+    returns the scores."""
+    got = score_particles(particles, gmap, local, opts)
+    ref = reference_scores(
+        particles,
+        gmap.classes,
+        gmap.instances,
+        gmap.window.ix0,
+        gmap.window.iy0,
+        gmap.resolution,
+        k,
+        local.xy,
+        local.classes,
+        local.uncertainty,
+        local.instances,
+        metric=opts.metric,
+        r=opts.regularizer_r if opts.use_regularizer else None,
+        use_uncertainty=opts.use_uncertainty,
+        eps=opts.uncertainty_eps,
+        use_instances=opts.use_instances,
+        instance_mean=opts.instance_mean,
+    )
+    np.testing.assert_array_equal(got.compared_cells, ref["compared"])
+    np.testing.assert_array_equal(got.matched_instances, ref["matched"])
+    np.testing.assert_allclose(got.class_scores, ref["cls"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.instance_scores, ref["inst"], rtol=0, atol=1e-9)
+    finite = np.isfinite(ref["log_w"])
+    np.testing.assert_array_equal(np.isfinite(got.log_weights), finite)
+    np.testing.assert_allclose(got.log_weights[finite], ref["log_w"][finite], rtol=1e-12, atol=1e-9)
+    return got

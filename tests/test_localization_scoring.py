@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from localization_reference import VOID, reference_scores
+from localization_reference import VOID, assert_scores_match_reference
 from uplam import _core
 from uplam.geometry import GridWindow
 from uplam.localization import GlobalMap, LocalMap, ScoringOptions, score_particles
@@ -61,36 +61,6 @@ VARIANTS = list(
 )
 
 
-def _check_parity(gmap, local, particles, opts, k):
-    got = score_particles(particles, gmap, local, opts)
-    ref = reference_scores(
-        particles,
-        gmap.classes,
-        gmap.instances,
-        gmap.window.ix0,
-        gmap.window.iy0,
-        gmap.resolution,
-        k,
-        local.xy,
-        local.classes,
-        local.uncertainty,
-        local.instances,
-        metric=opts.metric,
-        r=opts.regularizer_r if opts.use_regularizer else None,
-        use_uncertainty=opts.use_uncertainty,
-        eps=opts.uncertainty_eps,
-        use_instances=opts.use_instances,
-        instance_mean=opts.instance_mean,
-    )
-    np.testing.assert_array_equal(got.compared_cells, ref["compared"])
-    np.testing.assert_array_equal(got.matched_instances, ref["matched"])
-    np.testing.assert_allclose(got.class_scores, ref["cls"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(got.instance_scores, ref["inst"], rtol=0, atol=1e-9)
-    finite = np.isfinite(ref["log_w"])
-    np.testing.assert_array_equal(np.isfinite(got.log_weights), finite)
-    np.testing.assert_allclose(got.log_weights[finite], ref["log_w"][finite], rtol=1e-12, atol=1e-9)
-
-
 @pytest.mark.parametrize(("metric", "reg", "unc", "inst", "mean"), VARIANTS)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_every_variant_matches_the_numpy_reference(metric, reg, unc, inst, mean, seed):
@@ -103,7 +73,7 @@ def test_every_variant_matches_the_numpy_reference(metric, reg, unc, inst, mean,
         use_instances=inst,
         instance_mean=mean,
     )
-    _check_parity(gmap, local, particles, opts, 4)
+    assert_scores_match_reference(gmap, local, particles, opts, 4)
 
 
 @pytest.mark.parametrize("mean", ["matched", "observed"])
@@ -113,7 +83,7 @@ def test_unpacked_labels_of_a_large_taxonomy_match_too(mean):
     big = GlobalMap(gmap.window, gmap.classes, gmap.instances, num_classes=130)
     assert big.core_arguments()["flagged"] is False
     opts = ScoringOptions(instance_mean=mean)
-    _check_parity(big, local, particles, opts, 130)
+    assert_scores_match_reference(big, local, particles, opts, 130)
     packed = score_particles(particles, gmap, local, opts)
     plain = score_particles(particles, big, local, opts)
     np.testing.assert_allclose(packed.instance_scores, plain.instance_scores, atol=1e-12)

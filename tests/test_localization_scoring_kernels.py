@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from localization_reference import VOID, reference_scores
+from localization_reference import VOID, assert_scores_match_reference
 from uplam.geometry import GridWindow
-from uplam.localization import GlobalMap, LocalMap, ScoringOptions, score_particles
+from uplam.localization import GlobalMap, LocalMap, ScoringOptions
 
 
 def large_scene(seed: int, k: int, res: float = 0.25):
@@ -70,29 +70,5 @@ def test_every_class_count_path_matches_the_reference(k, metric, unc, inst, mean
         use_instances=inst,
         instance_mean=mean,
     )
-    got = score_particles(particles, gmap, local, opts)
-    ref = reference_scores(
-        particles,
-        gmap.classes,
-        gmap.instances,
-        gmap.window.ix0,
-        gmap.window.iy0,
-        gmap.resolution,
-        k,
-        local.xy,
-        local.classes,
-        local.uncertainty,
-        local.instances,
-        metric=metric,
-        r=10.0,
-        use_uncertainty=unc,
-        eps=opts.uncertainty_eps,
-        use_instances=inst,
-        instance_mean=mean,
-    )
+    got = assert_scores_match_reference(gmap, local, particles, opts, k)
     assert np.all(got.compared_cells[:1] > 1000)  # the aligned particle compares most cells
-    np.testing.assert_array_equal(got.compared_cells, ref["compared"])
-    np.testing.assert_array_equal(got.matched_instances, ref["matched"])
-    np.testing.assert_allclose(got.class_scores, ref["cls"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(got.instance_scores, ref["inst"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(got.log_weights, ref["log_w"], rtol=1e-12, atol=1e-9)
