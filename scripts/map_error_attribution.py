@@ -21,9 +21,7 @@ from typing import Any
 
 from uplam.config import UplamConfig
 from uplam.demo import demo_config
-from uplam.evaluation.map_scores import evaluate_map
-from uplam.evaluation.semantic import semantic_iou
-from uplam.evaluation.windows import align_to_window
+from uplam.evaluation.map_scores import evaluate_map, subset_mious
 from uplam.mapping import MapBuilder
 from uplam.simulation import SyntheticDrive
 
@@ -70,14 +68,11 @@ def score(seed: int, changes: dict[str, Any]) -> dict[str, Any]:
     gt, taxonomy = drive.gt_map, cfg.taxonomy()
     layers = panoptic_map.layers("evidential", probabilities=False)
     scores = evaluate_map(layers, layers.window, panoptic_map.landmarks, gt, taxonomy).to_dict()
-    classes = align_to_window(layers.classes, layers.window, gt.window, 255)
-    counts = align_to_window(layers.counts, layers.window, gt.window, 0)
-    uncertainty = align_to_window(layers.uncertainty, layers.window, gt.window, 1.0)
-    observed = (counts > 0) & gt.known
-    subsets = {}
-    for name, mask in (("count >= 2", counts >= 2), ("u~ < 0.5", uncertainty < 0.5)):
-        sub = semantic_iou(classes, gt.classes, observed & mask, taxonomy.num_classes)
-        subsets[name] = (100.0 * sub.miou, sub.evaluated_cells / max(1, int(observed.sum())))
+    seen_twice, confident = subset_mious(layers, layers.window, gt, taxonomy)
+    subsets = {
+        "count >= 2": (100.0 * seen_twice.miou, seen_twice.share),
+        "u~ < 0.5": (100.0 * confident.miou, confident.share),
+    }
     return {
         "iou": scores["iou"],
         "miou": scores["miou"],

@@ -317,10 +317,8 @@ def _subsets_note(details: dict[str, Any]) -> str:
         subs = details.get("mapping_cell_subsets", {}).get(key, {})
         if not subs:
             continue
-        text = ", ".join(
-            f"{_f(v['miou'])} % over {name.replace('>=', ' >= ').replace('<', ' < ')} "
-            f"({100 * v['share']:.0f} % of the cells)"
-            for name, v in subs.items()
+        text = " and ".join(
+            f"{_f(v['miou'])} % ({100 * v['share']:.0f} % of the cells)" for v in subs.values()
         )
         parts.append(f"{label} {text}")
     if not parts:
