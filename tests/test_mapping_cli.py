@@ -182,3 +182,12 @@ def test_map_command_skips_images_of_huge_windows(drive, tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     assert "skipped the PNG" in result.output
     assert (out / "map.npz").exists() and not (out / "panoptic.png").exists()
+
+
+def test_map_command_progress_bar_can_be_switched_off(drive, tmp_path):
+    args = ["map", str(drive), "--stop", "2"]
+    shown = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "a")])
+    quiet = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "b"), "--no-progress"])
+    assert shown.exit_code == 0 and quiet.exit_code == 0, quiet.output
+    assert "mapping:" in shown.output and "mapping:" not in quiet.output
+    assert "mapped 2 frames" in quiet.output

@@ -189,7 +189,12 @@ def test_cli_simulate(tmp_path):
     assert len(ds) == 2 and ds.meta["source"]["config"]["seed"] == 5
     assert ds[1].images["front"].shape == (64, 160, 3)
     assert (out / "config.yaml").exists()
-    again = CliRunner().invoke(app, ["simulate", "--out", str(out), "--frames", "2"])
+    assert "simulate:" in result.output  # the progress bar (stderr)
+    # refused (the folder exists) after the bar would have opened at 0 %
+    again = CliRunner().invoke(
+        app, ["simulate", "--out", str(out), "--frames", "2", "--no-progress"]
+    )
+    assert "simulate:" not in again.output
     assert again.exit_code == 2 and "overwrite" in again.output
     bad = CliRunner().invoke(app, ["simulate", "--out", str(out), "--set", "simulation.nope=1"])
     assert bad.exit_code == 2 and "unknown key" in bad.output

@@ -35,9 +35,11 @@ def demo(
     ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
-    """Generate the synthetic drive and a second pass through the same town, build the map
-    with all three aggregators, evaluate it, run the localization ablations over seeds, and
-    write report.md, metrics.json, details.json, figures and the resolved config."""
+    """Run the whole method on the built-in synthetic drive and report it like the paper.
+
+    Generates the synthetic drive and a second pass through the same town, builds the map
+    with all three aggregators, evaluates it, runs the localization ablations over seeds, and
+    writes report.md, metrics.json, details.json, figures and the resolved config."""
     from uplam.demo import demo_config, print_tables, run_demo, write_outputs
     from uplam.io.results import create_run_dir
 

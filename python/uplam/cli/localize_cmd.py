@@ -78,8 +78,10 @@ def localize(
     ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
-    """Localize every frame of DATASET in the map: trajectory (TUM, KITTI, .npy), per-frame
-    errors (CSV), metrics.json and an error plot per run folder."""
+    """Localize every frame of DATASET in a map with the particle filter.
+
+    Writes per run folder the trajectory (TUM, KITTI, .npy), per-frame errors (CSV),
+    metrics.json and an error plot."""
     from uplam.data.registry import DataloaderRegistry
     from uplam.io.atomic import atomic_write_text
     from uplam.io.results import create_run_dir

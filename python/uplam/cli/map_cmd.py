@@ -148,6 +148,7 @@ def map_command(
             "--scheduler: OUT/map.zarr).",
         ),
     ] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Build a panoptic BEV map of a drive (all three aggregators).
 
@@ -190,6 +191,7 @@ def map_command(
             scheduler=scheduler,
             workers=workers,
             store=store,
+            progress=progress,
         )
         return
     if workers is not None:
@@ -215,7 +217,9 @@ def map_command(
     end = len(ds) if stop is None else min(stop, len(ds))
     builder = MapBuilder(cfg)
     t0 = time.perf_counter()
-    bar = tqdm(range(start, end), desc="mapping", unit="frame", dynamic_ncols=True)
+    bar = tqdm(
+        range(start, end), desc="mapping", unit="frame", dynamic_ncols=True, disable=not progress
+    )
     try:
         for i in bar:
             frame = ds[i]

@@ -44,6 +44,7 @@ def simulate(
             "--workers", min=1, help="Processes generating frames (default: CPUs, max 4)."
         ),
     ] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Generate the synthetic town drive (the built-in dataset) and write it to --out.
 
@@ -88,7 +89,7 @@ def simulate(
         # starting a worker costs seconds (imports, town): worth it only for longer drives
         n_workers = min(os.cpu_count() or 1, 4) if len(drive) >= PARALLEL_MIN_FRAMES else 1
     try:
-        with tqdm(total=len(drive), desc="simulate", unit="frame") as bar:
+        with tqdm(total=len(drive), desc="simulate", unit="frame", disable=not progress) as bar:
             write_synthetic_drive(
                 sim,
                 out,

@@ -41,6 +41,7 @@ def fleet_map(
     scheduler: str | None,
     workers: int | None,
     store: Path | None,
+    progress: bool = True,
 ) -> None:
     """Build one map of ``datasets`` and write the run folder (see the module docstring)."""
     from uplam.cli.map_cmd import _write_map_images, _write_tables
@@ -92,7 +93,7 @@ def fleet_map(
             workers=workers,
             store=store_path,
             registry=registry,
-            progress=True,
+            progress=progress,
         )
     except (KeyError, ValueError, FileNotFoundError, FileExistsError, ImportError, OSError) as exc:
         raise _fail(str(exc).strip("'\"")) from None
