@@ -294,34 +294,25 @@ fn prefetch(rec: &[u64]) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        // one word per 64-byte line, and the last word (a record may straddle a line more)
-        for w in rec.iter().step_by(8).chain(rec.last()) {
+        let first = rec.as_ptr().cast::<i8>();
+        let bytes = std::mem::size_of_val(rec);
+        // one address per 64-byte line from the first byte, and the last byte (a record
+        // that does not start on a line boundary reaches one line further)
+        let mut offset = 0;
+        while offset < bytes {
             // SAFETY: SSE is part of the x86_64 baseline, and a prefetch never faults or
-            // changes memory; the pointer points into `rec`.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(std::ptr::from_ref(w).cast::<i8>()) };
+            // changes memory; offset < bytes, so the pointer points into `rec`.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(first.wrapping_add(offset)) };
+            offset += 64;
+        }
+        if bytes > 0 {
+            // SAFETY: as above; bytes - 1 is the last byte of `rec`.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(first.wrapping_add(bytes - 1)) };
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         std::hint::black_box(rec.first());
-    }
-}
-
-/// Prefetch row `i` of a row-major `(N, k)` array (its first and last value's lines).
-#[inline(always)]
-fn prefetch_row(values: &[f32], k: usize, i: usize) {
-    let row = &values[k * i..k * (i + 1)];
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        for v in row.first().into_iter().chain(row.last()) {
-            // SAFETY: as in `prefetch`; the pointer points into `values`.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(std::ptr::from_ref(v).cast::<i8>()) };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        std::hint::black_box(row.first());
     }
 }
 
@@ -368,8 +359,9 @@ pub(super) fn integrate_tile(
     layout: &Layout,
     runs: &[(u32, u32)],
     frame: &Frame<'_, '_>,
+    scratch: &mut TileScratch,
 ) -> IntegrateStats {
-    with_shape!(*layout, shape => integrate_tile_with(tile, shape, runs, frame))
+    with_shape!(*layout, shape => integrate_tile_with(tile, shape, runs, frame, scratch))
 }
 
 /// Find (or create) the record of point `j` of `batch` and prefetch it.
@@ -472,55 +464,61 @@ fn update<S: RecordShape>(
     stats.integrated += 1;
 }
 
+/// Buffers of the tile update, reused across the tiles one task integrates.
+pub(super) struct TileScratch {
+    cur: Batch,
+    next: Batch,
+    old_alpha: Vec<f32>,
+}
+
+impl TileScratch {
+    pub(super) fn new(k: usize) -> Self {
+        TileScratch {
+            cur: Batch::new(k),
+            next: Batch::new(k),
+            old_alpha: vec![0.0; k],
+        }
+    }
+}
+
 /// The update of one tile by its points of the frame (runs in parallel across tiles).
 ///
-/// Three batches are in flight, interleaved point by point so that the prefetches spread
-/// over the work: point `j` of `ahead` has its input rows and slot index entry prefetched,
-/// point `j` of `next` its record found (or created) and prefetched, point `j` of `cur`
-/// updates its record; then `next`'s contributions are computed.
+/// Two batches are in flight, interleaved point by point so that the record prefetches
+/// spread over the work: point `j` of `next` has its record found (or created) and
+/// prefetched while point `j` of `cur` updates its record; then `next`'s contributions are
+/// computed. Input rows are read in runs of consecutive points, which the hardware
+/// prefetcher follows on its own.
 fn integrate_tile_with<S: RecordShape>(
     tile: &mut Tile,
     shape: S,
     runs: &[(u32, u32)],
     frame: &Frame<'_, '_>,
+    scratch: &mut TileScratch,
 ) -> IntegrateStats {
     let k = shape.k();
     let mut stats = IntegrateStats::default();
-    let mut old_alpha = vec![0.0f32; k];
     let mut points = TilePoints::new(runs);
-    let mut cur = Batch::new(k);
-    let mut next = Batch::new(k);
-    let mut ahead = Batch::new(k);
-    let fetch = |tile: &Tile, b: &Batch, j: usize| {
-        let i = b.idx[j] as usize;
-        prefetch_row(frame.input.softmax, k, i);
-        prefetch_row(frame.input.alpha, k, i);
-        tile.prefetch_slot(frame.locals[i] as usize);
-    };
+    let TileScratch {
+        cur,
+        next,
+        old_alpha,
+    } = scratch;
     cur.len = points.fill(&mut cur.idx);
     for j in 0..cur.len {
-        resolve(tile, shape, &mut cur, j, frame, &mut stats);
+        resolve(tile, shape, cur, j, frame, &mut stats);
     }
-    contributions(&mut cur, k, frame);
-    next.len = points.fill(&mut next.idx);
-    for j in 0..next.len {
-        fetch(tile, &next, j);
-    }
-    // batches are full but the last, so cur.len >= next.len >= ahead.len
+    contributions(cur, k, frame);
+    // batches are full but the last, so cur.len >= next.len
     while cur.len > 0 {
-        ahead.len = points.fill(&mut ahead.idx);
+        next.len = points.fill(&mut next.idx);
         for j in 0..cur.len {
-            if j < ahead.len {
-                fetch(tile, &ahead, j);
-            }
             if j < next.len {
-                resolve(tile, shape, &mut next, j, frame, &mut stats);
+                resolve(tile, shape, next, j, frame, &mut stats);
             }
-            update(tile, shape, &cur, j, frame, &mut old_alpha, &mut stats);
+            update(tile, shape, cur, j, frame, old_alpha, &mut stats);
         }
-        contributions(&mut next, k, frame);
-        std::mem::swap(&mut cur, &mut next);
-        std::mem::swap(&mut next, &mut ahead);
+        contributions(next, k, frame);
+        std::mem::swap(cur, next);
     }
     stats
 }

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::aggregate::{cell_output, Aggregator};
 use super::hash::FxHashMap;
-use super::integrate::{integrate_tile, locate, Frame, INVALID};
+use super::integrate::{integrate_tile, locate, Frame, TileScratch, INVALID};
 use super::quantize::{log_odds, quantize_evidence, quantize_log_odds, ALPHA_MAX, MAX_CELL_COUNT};
 use super::record::{replaces, Layout, RecordShape};
 use super::tile::Tile;
@@ -384,7 +384,10 @@ impl PanopticGrid {
             .collect();
         let stats = work
             .into_par_iter()
-            .map(|(tile, runs)| integrate_tile(tile, &layout, runs, &frame))
+            .map_init(
+                || TileScratch::new(layout.k),
+                |scratch, (tile, runs)| integrate_tile(tile, &layout, runs, &frame, scratch),
+            )
             .reduce(IntegrateStats::default, IntegrateStats::add);
         Ok(IntegrateStats { invalid, ..stats })
     }

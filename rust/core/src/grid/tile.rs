@@ -42,15 +42,6 @@ impl SlotIndex {
         }
     }
 
-    /// The index entry of `local`, for a prefetch.
-    #[inline]
-    fn entry_ptr(&self, local: usize) -> *const i8 {
-        match self {
-            SlotIndex::Narrow(v) => std::ptr::from_ref(&v[local]).cast(),
-            SlotIndex::Wide(v) => std::ptr::from_ref(&v[local]).cast(),
-        }
-    }
-
     fn bytes(&self) -> usize {
         match self {
             SlotIndex::Narrow(v) => v.len() * 2,
@@ -101,21 +92,6 @@ impl Tile {
             0 => None,
             s => Some(s as usize - 1),
         }
-    }
-
-    /// Ask the CPU to start loading the index entry of `local` (no effect on results).
-    #[inline(always)]
-    pub fn prefetch_slot(&self, local: usize) {
-        let ptr = self.index.entry_ptr(local);
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            // SAFETY: SSE is part of the x86_64 baseline, and a prefetch never faults or
-            // changes memory; the pointer points into the index.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr) };
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        std::hint::black_box(ptr);
     }
 
     #[inline(always)]
