@@ -49,6 +49,15 @@ def test_bad_overrides_raise(override):
         UplamConfig().with_overrides([override])
 
 
+def test_validation_errors_name_each_field_and_value():
+    with pytest.raises(ConfigError) as info:
+        UplamConfig().with_overrides(["mapping.method=foo", "localization.num_particles=abc"])
+    message = str(info.value)
+    assert message.startswith("overrides: mapping.method: Input should be 'evidential'")
+    assert "(got 'foo')" in message and "localization.num_particles:" in message
+    assert "(got 'abc')" in message and "errors.pydantic.dev" not in message
+
+
 def test_unknown_key_in_file_is_an_error(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("mapping:\n  resolutoin_m: 0.2\n")

@@ -18,6 +18,16 @@ class ConfigError(ValueError):
     """A configuration file or override is malformed or fails validation."""
 
 
+def describe_validation_error(exc: ValidationError) -> str:
+    """One line per failed field: ``section.key: message (got value)``."""
+    lines = []
+    for err in exc.errors(include_url=False):
+        where = ".".join(str(part) for part in err["loc"]) or "(top level)"
+        got = f" (got {err['input']!r})" if err["type"] != "missing" else ""
+        lines.append(f"{where}: {err['msg']}{got}")
+    return "; ".join(lines)
+
+
 class ConfigModel(BaseModel):
     """Unknown keys are errors (a typo must not silently fall back to a default)."""
 
@@ -49,7 +59,7 @@ class ConfigModel(BaseModel):
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
-            raise ConfigError(f"{source}: {exc}") from exc
+            raise ConfigError(f"{source}: {describe_validation_error(exc)}") from exc
 
     def with_overrides(self: ModelT, overrides: Iterable[str]) -> ModelT:
         """A copy with ``section.key=value`` overrides applied (values parsed as YAML)."""
