@@ -155,6 +155,10 @@ def test_cli_writes_trajectories_errors_metrics_and_plot(tmp_path, monkeypatch):
     cfg = UplamConfig.from_yaml(run / "config.yaml")
     assert cfg.localization.num_particles == 80
     assert "MAE over seeds" in result.output
+    # the metrics table: one row per seed and the mean over seeds, with the numbers of metrics.json
+    assert "Localization errors" in result.output and "mean ± std" in result.output
+    seed0 = metrics["per_seed"]["0"]["errors"]["mae"]["translational"]
+    assert f"{seed0:.3f}" in result.output
 
     bad = CliRunner().invoke(
         app,

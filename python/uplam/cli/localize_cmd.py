@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 import typer
@@ -170,12 +170,54 @@ def localize(
         plot_errors(runs, run_dir / "errors.png", title=f"{dataset.name}: localization errors")
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     if summaries:
+        _print_metrics_table(metrics)
         mean = metrics["over_seeds"]["mean"]["mae"]  # type: ignore[index]
         typer.echo(
             "MAE over seeds: "
             + ", ".join(f"{k} {v:.3f}{' deg' if k == 'yaw' else ' m'}" for k, v in mean.items())
         )
     typer.echo(f"wrote {run_dir}")
+
+
+_TABLE_ERRORS = (
+    ("mae", "translational", "MAE trans"),
+    ("mae", "lateral", "MAE lat"),
+    ("mae", "longitudinal", "MAE long"),
+    ("mae", "yaw", "MAE yaw"),
+    ("rmse", "translational", "RMSE trans"),
+    ("rmse", "yaw", "RMSE yaw"),
+)
+
+
+def _print_metrics_table(metrics: dict[str, Any]) -> None:
+    """Per-seed errors and their mean +- std over seeds, as a rich table on stdout."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="Localization errors (m; yaw in deg)", title_justify="left")
+    table.add_column("seed", no_wrap=True)
+    for _, _, head in _TABLE_ERRORS:
+        table.add_column(head, justify="right", no_wrap=True)
+    table.add_column("ms/frame", justify="right", no_wrap=True)
+    for seed, entry in metrics["per_seed"].items():
+        errors = entry.get("errors")
+        if errors is None:
+            continue
+        cells = [f"{errors[kind][axis]:.3f}" for kind, axis, _ in _TABLE_ERRORS]
+        table.add_row(seed, *cells, f"{entry['step_ms_mean']:.1f}")
+    over = metrics["over_seeds"]
+    table.add_row(
+        "mean ± std",
+        *(
+            f"{over['mean'][kind][axis]:.3f} ± {over['std'][kind][axis]:.3f}"
+            for kind, axis, _ in _TABLE_ERRORS
+        ),
+        "",
+    )
+    console = Console()
+    # 8 columns with "mean ± std" cells: wider than 80 characters, narrower than most terminals
+    console.width = max(console.width, 132)
+    console.print(table)
 
 
 def _load_global_map(map_dir: str, dataset: Dataset, cfg: UplamConfig) -> GlobalMap:
