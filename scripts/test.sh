@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs everything (a virtual environment in .venv with every extra) and runs all tests:
-# formatting and lint checks, `cargo test` for the Rust workspace, and pytest.
+# formatting, lint and type checks, `cargo test` for the Rust workspace, and pytest.
 # Usage: ./scripts/test.sh [pytest arguments...]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,6 +19,10 @@ cargo test --workspace --locked
 
 "$VENV/bin/ruff" check python tests benches scripts
 "$VENV/bin/ruff" format --check python tests benches scripts
+# static types of the package (settings in pyproject.toml), and the .pyi stubs of the compiled
+# extension against the extension itself
+"$VENV/bin/mypy"
+"$VENV/bin/python" -m mypy.stubtest uplam._core
 
 set +e
 "$VENV/bin/python" -m pytest "$@"

@@ -373,3 +373,11 @@ def test_mapping_runs_on_the_network_perception(tmp_path):
     report = builder.integrate(frame, provider(frame))
     assert report.integrated + builder.counters.association.void > 0
     assert builder.map.taxonomy == PAPER_TAXONOMY
+
+
+def test_checkpoint_metadata_needs_three_normalization_values():
+    data = _meta().to_json()
+    assert CheckpointMeta.from_json(data, "m").normalize_mean == _meta().normalize_mean
+    data["normalize_std"] = [0.2, 0.2]
+    with pytest.raises(CheckpointError, match=r"normalize_std: expected 3 values"):
+        CheckpointMeta.from_json(data, "m")

@@ -4,8 +4,37 @@ All array arguments must be C-contiguous numpy arrays of the stated dtype and sh
 else raises ShapeError (a ValueError) naming the argument. The GIL is released during work.
 """
 
+from typing import final
+
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import Self
+
+__all__ = [
+    "ALPHA_MAX",
+    "EVIDENCE_FRAC_BITS",
+    "GRID_VOID_ID",
+    "LOG_ODDS_FRAC_BITS",
+    "MAX_CELL_COUNT",
+    "SOFTMAX_CLAMP",
+    "InvalidParameterError",
+    "PanopticGrid",
+    "ShapeError",
+    "SimScene",
+    "UplamError",
+    "__version__",
+    "cell_indices",
+    "evidential_logits",
+    "gaussian_blur",
+    "kld_required_particles",
+    "kld_sample_size",
+    "pack_global_labels",
+    "pcg64_uniform",
+    "resample",
+    "score_particles",
+    "shade_rgb",
+    "transform_points_se2",
+]
 
 __version__: str
 
@@ -23,6 +52,7 @@ def cell_indices(points: npt.NDArray[np.float64], resolution: float) -> npt.NDAr
 
 # --- simulation (rust/python/src/simulation.rs) ---------------------------------------------
 
+@final
 class SimScene:
     """A static scene for ray casting (the synthetic town): flat ground z = 0 whose material
     per BEV cell is ``ground_materials`` ((ny, nx) uint8, row = iy - iy0, column = ix - ix0,
@@ -37,8 +67,8 @@ class SimScene:
     and ``point`` (..., 3) float32 in the world frame.
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         boxes: npt.NDArray[np.float64],
         box_material: npt.NDArray[np.uint8],
         box_object: npt.NDArray[np.int32],
@@ -51,7 +81,7 @@ class SimScene:
         ground_origin: tuple[int, int],
         resolution: float,
         outside_material: int,
-    ) -> None: ...
+    ) -> Self: ...
     @property
     def num_primitives(self) -> int: ...
     @property
@@ -91,14 +121,15 @@ def evidential_logits(
     scores: npt.NDArray[np.float32],
     distance: npt.NDArray[np.float32],
     noise: npt.NDArray[np.float32],
+    presence: npt.NDArray[np.float32],
     noise_factor: int,
-    gain: npt.NDArray[np.float32],
-    gain_factor: int,
-    class_gain: npt.NDArray[np.float32],
-    logit_gain: float,
-    gain_half_distance: float,
+    miscalibration: npt.NDArray[np.float32],
+    miscalibration_factor: int,
     score_noise: float,
     noise_distance: float,
+    min_uncertainty: float,
+    max_uncertainty: float,
+    sharpness: float,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
     """The simulated perception's last step: (logits (H, W, K), alpha (H, W, K), argmax
     over the K + 1 channels (H, W)); see uplam.simulation.perception."""
@@ -203,10 +234,11 @@ ALPHA_MAX: float
 SOFTMAX_CLAMP: float
 MAX_CELL_COUNT: int
 
+@final
 class PanopticGrid:
     """Sparse tiled BEV grid; evidential, log-odds-softmax and latest aggregators in one pass."""
 
-    def __init__(self, resolution: float, tile_size: int, num_classes: int) -> None: ...
+    def __new__(cls, resolution: float, tile_size: int, num_classes: int) -> Self: ...
     @property
     def resolution(self) -> float: ...
     @property

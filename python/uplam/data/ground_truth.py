@@ -24,7 +24,9 @@ class GroundTruthMap:
     window: GridWindow
     classes: np.ndarray
     instances: np.ndarray
-    known: np.ndarray | None = None
+    # None (the default) means "all known": __post_init__ replaces it by an all-true mask, so
+    # the attribute is always an array
+    known: np.ndarray = None  # type: ignore[assignment]
     landmarks: LandmarkTable = field(default_factory=LandmarkTable.empty)
 
     def __post_init__(self) -> None:

@@ -60,9 +60,9 @@ def check_poses(poses: np.ndarray, n: int, source: str) -> np.ndarray:
         last = np.abs(arr[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
         rot = arr[:, :3, :3]
         ortho = np.abs(rot @ np.swapaxes(rot, 1, 2) - np.eye(3)).max(axis=(1, 2))
-        bad = np.flatnonzero((last > 1e-9) | (ortho > 1e-5) | (np.linalg.det(rot) < 0))
-        if bad.size:
-            raise ValueError(f"{source}: pose {int(bad[0])} is not a rigid transform")
+        not_rigid = np.flatnonzero((last > 1e-9) | (ortho > 1e-5) | (np.linalg.det(rot) < 0))
+        if not_rigid.size:
+            raise ValueError(f"{source}: pose {int(not_rigid[0])} is not a rigid transform")
     return np.ascontiguousarray(arr)
 
 

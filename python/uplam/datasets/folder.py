@@ -81,7 +81,8 @@ def _png_bytes(array: np.ndarray) -> bytes:
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
     buf = io.BytesIO()
-    (np.savez_compressed if compress else np.savez)(buf, **arrays)
+    # numpy's stub types ** keys as its allow_pickle flag
+    (np.savez_compressed if compress else np.savez)(buf, **arrays)  # type: ignore[arg-type]
     return buf.getvalue()
 
 
@@ -659,7 +660,8 @@ class FolderDataset:
                 window=window,
                 classes=data["classes"],
                 instances=data["instances"],
-                known=data.get("known"),
+                # drives written before the "known" layer: everything is labelled
+                known=data["known"] if "known" in data else np.ones((ny, nx), dtype=bool),
                 landmarks=landmarks,
             )
         except (KeyError, TypeError, ValueError) as exc:

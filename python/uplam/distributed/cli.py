@@ -101,7 +101,10 @@ def fleet_map(
     files: dict[str, Path] = {}
     if result.store is not None:
         files["store"] = Path(result.store.path)
-    num_cells = result.store.num_cells if result.store is not None else result.map.num_cells
+    built = result.store if result.store is not None else result.map
+    if built is None:  # build_map returns one of the two
+        raise _fail("the build returned neither a map nor a tile store")
+    num_cells = built.num_cells
     panoptic_map = None
     if num_cells <= NPZ_MAX_CELLS:
         panoptic_map = result.open_map()
@@ -115,7 +118,7 @@ def fleet_map(
         )
     landmark_source: Any = panoptic_map if panoptic_map is not None else result.store
     files.update(_write_tables(run_dir, landmark_source, _frames_csv(result.reports), cfg))
-    window = (result.store or result.map).window()
+    window = built.window()
     summary: dict[str, Any] = {
         "datasets": [str(p) for p in datasets],
         "method": cfg.mapping.method,
@@ -128,7 +131,7 @@ def fleet_map(
         "frames": result.counters.get("frames", 0),
         "points": result.counters,
         "observed_cells": num_cells,
-        "tiles": result.store.num_tiles if result.store is not None else result.map.num_tiles,
+        "tiles": built.num_tiles,
         "landmarks": len(result.landmarks),
         "window": {
             "ix0": window.ix0,

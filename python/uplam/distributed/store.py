@@ -93,7 +93,7 @@ def _zarr() -> Any:
 def tile_checksum(values: np.ndarray) -> int:
     """CRC-32 of an array's values in C order, little endian."""
     arr = np.ascontiguousarray(values, dtype=values.dtype.newbyteorder("<"))
-    return zlib.crc32(arr.view(np.uint8).reshape(-1))
+    return zlib.crc32(arr.view(np.uint8).reshape(-1).data)
 
 
 @dataclass(frozen=True)

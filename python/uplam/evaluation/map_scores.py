@@ -29,12 +29,16 @@ from uplam.geometry.grid import GridWindow
 
 
 class MapLayersLike(Protocol):
-    """Dense layers of a map over a window (see ``PanopticMap.layers``)."""
+    """Dense layers of a map over a window (see ``PanopticMap.layers``); read-only."""
 
-    classes: np.ndarray
-    uncertainty: np.ndarray
-    counts: np.ndarray
-    instances: np.ndarray
+    @property
+    def classes(self) -> np.ndarray: ...
+    @property
+    def uncertainty(self) -> np.ndarray: ...
+    @property
+    def counts(self) -> np.ndarray: ...
+    @property
+    def instances(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ class MotionModel:
 
     @classmethod
     def from_config(cls, config: MotionNoiseConfig) -> MotionModel:
-        return cls(tuple(config.relative_sigma), config.min_sigma_xy_m, config.min_sigma_yaw_rad)
+        sx, sy, syaw = config.relative_sigma
+        return cls((sx, sy, syaw), config.min_sigma_xy_m, config.min_sigma_yaw_rad)
 
     def sigmas(self, delta: np.ndarray) -> np.ndarray:
         """(3,) noise sigma of each component for the increment ``delta``."""

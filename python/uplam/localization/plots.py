@@ -30,9 +30,12 @@ def plot_errors(runs: Sequence[LocalizationRun], path: str | Path, title: str = 
         raise ValueError("runs: none has errors (the dataset has no reference poses)")
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
     for run in usable:
-        frames = np.arange(len(run.errors))
+        errors = run.errors
+        if errors is None:  # filtered out above; narrows the type
+            continue
+        frames = np.arange(len(errors))
         for ax, (name, _) in zip(axes, _PANELS, strict=True):
-            ax.plot(frames, run.errors.component(name), lw=0.9, label=f"seed {run.seed}")
+            ax.plot(frames, errors.component(name), lw=0.9, label=f"seed {run.seed}")
     for ax, (_, label) in zip(axes, _PANELS, strict=True):
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

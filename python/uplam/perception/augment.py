@@ -23,7 +23,7 @@ def resize_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     h, w = size_hw
     if image.shape[:2] == (h, w):
         return image
-    return np.asarray(Image.fromarray(image).resize((w, h), Image.BILINEAR))
+    return np.asarray(Image.fromarray(image).resize((w, h), Image.Resampling.BILINEAR))
 
 
 def resize_labels(labels: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
@@ -32,9 +32,9 @@ def resize_labels(labels: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     if labels.shape == (h, w):
         return labels
     if labels.dtype == np.uint8:
-        return np.asarray(Image.fromarray(labels).resize((w, h), Image.NEAREST))
+        return np.asarray(Image.fromarray(labels).resize((w, h), Image.Resampling.NEAREST))
     as_int = np.ascontiguousarray(labels, dtype=np.int32)
-    out = np.asarray(Image.fromarray(as_int, mode="I").resize((w, h), Image.NEAREST))
+    out = np.asarray(Image.fromarray(as_int, mode="I").resize((w, h), Image.Resampling.NEAREST))
     return out.astype(labels.dtype, copy=False)
 
 

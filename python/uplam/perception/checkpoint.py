@@ -72,8 +72,8 @@ class CheckpointMeta:
             network=config.network,
             grouping=config.grouping,
             image_scale=config.image_scale,
-            normalize_mean=tuple(config.normalize_mean),
-            normalize_std=tuple(config.normalize_std),
+            normalize_mean=config.normalize_mean,
+            normalize_std=config.normalize_std,
             training=config.model_dump(mode="json"),
             epoch=epoch,
             global_step=step,
@@ -113,8 +113,8 @@ class CheckpointMeta:
                 network=NetworkConfig.model_validate(data["network"]),
                 grouping=InstanceGroupingConfig.model_validate(data["grouping"]),
                 image_scale=float(data["image_scale"]),
-                normalize_mean=tuple(float(v) for v in data["normalize_mean"]),
-                normalize_std=tuple(float(v) for v in data["normalize_std"]),
+                normalize_mean=_rgb_triple(data["normalize_mean"], "normalize_mean"),
+                normalize_std=_rgb_triple(data["normalize_std"], "normalize_std"),
                 training=dict(data.get("training", {})),
                 epoch=int(data.get("epoch", 0)),
                 global_step=int(data.get("global_step", 0)),
@@ -122,6 +122,14 @@ class CheckpointMeta:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{source}: malformed checkpoint metadata ({exc})") from exc
+
+
+def _rgb_triple(values: Any, name: str) -> tuple[float, float, float]:
+    """Three floats (one per RGB channel), or ValueError naming the field."""
+    floats = [float(v) for v in values]
+    if len(floats) != 3:
+        raise ValueError(f"{name}: expected 3 values (R, G, B), got {values!r}")
+    return (floats[0], floats[1], floats[2])
 
 
 def tensors_digest(tensors: dict[str, torch.Tensor]) -> str:

@@ -257,19 +257,19 @@ class MapillaryVistasV2:
             by_name[readable] = label_id
         matched = 0
         for cat in categories:
-            label_id = None
+            found: int | None = None
             for key in ("supercategory", "name"):
                 value = cat.get(key)
                 if isinstance(value, str) and value in by_name:
-                    label_id = by_name[value]
+                    found = by_name[value]
                     break
-            if label_id is None:
+            if found is None:
                 self._category_lut[int(cat["id"])] = (VOID_ID, False)
             else:
                 matched += 1
                 self._category_lut[int(cat["id"])] = (
-                    int(self._lut[label_id]),
-                    bool(self._thing_lut[label_id]),
+                    int(self._lut[found]),
+                    bool(self._thing_lut[found]),
                 )
         if matched == 0:
             raise ValueError(

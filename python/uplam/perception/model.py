@@ -127,7 +127,10 @@ class EvidentialPanopticNet(nn.Module):
         self.center_head = Head(d, self.config.head_width, 1)
         self.offset_head = Head(d, self.config.head_width, 2)
         # start the heatmap near 0 everywhere (sigmoid(-4) = 0.018), as most targets are 0
-        nn.init.constant_(self.center_head[-1].bias, -4.0)
+        bias = self.center_head[-1].bias
+        if not isinstance(bias, torch.Tensor):  # Head ends in a Conv2d with a bias
+            raise TypeError("center head: expected a final convolution with a bias")
+        nn.init.constant_(bias, -4.0)
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         if x.ndim != 4 or x.shape[1] != 3:

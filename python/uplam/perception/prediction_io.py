@@ -100,7 +100,7 @@ def save_prediction(
             raise ValueError(f"logits: expected (H, W, K + 1), got {lg.shape}")
         arrays["logits"] = lg
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub: ** vs allow_pickle
     paths = [out / f"{stem}.npz"]
     atomic_write_bytes(paths[0], buf.getvalue())
     colors = taxonomy.colorize(arrays["classes"])

@@ -52,7 +52,8 @@ class DriveLabelSource:
         cameras: Sequence[str] | None = None,
         frames: Sequence[int] | None = None,
     ) -> None:
-        if not callable(getattr(dataset, "labels", None)):
+        labels = getattr(dataset, "labels", None)
+        if not callable(labels):
             raise ValueError(
                 f"{type(dataset).__name__} has no labels(index, camera) method: it carries no "
                 "ground-truth camera labels to train on (use a synthetic drive or its folder)"
@@ -60,6 +61,7 @@ class DriveLabelSource:
         if len(dataset) == 0:
             raise ValueError("the drive has no frames")
         self.dataset = dataset
+        self._labels = labels
         if cameras is None:
             names = getattr(dataset, "camera_names", None)
             cameras = tuple(names) if names else dataset[0].calibration.camera_names
@@ -90,7 +92,7 @@ class DriveLabelSource:
             if camera not in images:
                 raise ValueError(f"frame {frame} has no image of camera {camera!r}")
             image = images[camera]
-        classes, instances = _labels_pair(self.dataset.labels(frame, camera), f"labels of {name}")
+        classes, instances = _labels_pair(self._labels(frame, camera), f"labels of {name}")
         return SegmentationSample(image=image, classes=classes, instances=instances, name=name)
 
 

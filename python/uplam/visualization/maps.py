@@ -126,6 +126,12 @@ class MapPanels:
         return rgb
 
 
+def _unit_rgb(rgb: Sequence[int]) -> tuple[float, float, float]:
+    """An 8-bit RGB colour as matplotlib's 0..1 floats."""
+    r, g, b = rgb
+    return (r / 255, g / 255, b / 255)
+
+
 def plot_map_panels(
     rows: Sequence[tuple[str, MapPanels]],
     taxonomy: ClassTaxonomy,
@@ -179,11 +185,11 @@ def plot_map_panels(
         axes[0], ("Ground truth", "Predicted map", "Uncertainty map", "Error map"), strict=True
     ):
         a.set_title(name, fontsize=10)
-    handles = [Patch(color=np.array(c.color) / 255, label=c.name) for c in taxonomy.classes]
+    handles = [Patch(color=_unit_rgb(c.color), label=c.name) for c in taxonomy.classes]
     handles += [
-        Patch(color=np.array(BACKGROUND_RGB) / 255, label="background"),
-        Patch(color=np.array(WRONG_RGB) / 255, label="wrong class"),
-        Patch(color=np.array(CORRECT_RGB) / 255, label="right class"),
+        Patch(color=_unit_rgb(BACKGROUND_RGB), label="background"),
+        Patch(color=_unit_rgb(WRONG_RGB), label="wrong class"),
+        Patch(color=_unit_rgb(CORRECT_RGB), label="right class"),
     ]
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
     if mappable is not None:

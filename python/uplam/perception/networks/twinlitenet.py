@@ -80,7 +80,8 @@ class _EspBranches(nn.Module):
 
     def branches(self, x: torch.Tensor) -> torch.Tensor:
         reduced = self.c1(x)
-        outs = [self.d1(reduced)]
+        # the branches are attributes d1, d2, ... (the checkpoint's key names), set in __init__
+        outs = [self.get_submodule("d1")(reduced)]
         running = None
         for d in DILATIONS[1:]:
             y = getattr(self, f"d{d}")(reduced)
