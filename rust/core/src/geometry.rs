@@ -69,6 +69,39 @@ pub fn cell_index(coordinate: f64, resolution: f64) -> Option<i64> {
     }
 }
 
+/// `floor(s / resolution)` of every value into `dst`; true if some value is not finite or its
+/// index not in `i64` (those entries are then meaningless).
+#[inline(always)]
+fn floor_chunk_with(src: &[f64], dst: &mut [i64], resolution: f64) -> bool {
+    let mut bad = false;
+    for (s, d) in src.iter().zip(dst.iter_mut()) {
+        let c = (s / resolution).floor();
+        bad |= !(-I64_LIMIT..I64_LIMIT).contains(&c);
+        *d = c as i64;
+    }
+    bad
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn floor_chunk_avx2(src: &[f64], dst: &mut [i64], resolution: f64) -> bool {
+    floor_chunk_with(src, dst, resolution)
+}
+
+/// [`floor_chunk_with`], with AVX2 where the CPU has it: `floor` is then one vector
+/// instruction instead of a libm call per value (the x86_64 baseline has no rounding
+/// instruction). The same IEEE division and an exact floor, so the same integers either way.
+fn floor_chunk(src: &[f64], dst: &mut [i64], resolution: f64) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the running CPU supports AVX2, checked just above.
+            return unsafe { floor_chunk_avx2(src, dst, resolution) };
+        }
+    }
+    floor_chunk_with(src, dst, resolution)
+}
+
 /// Check that a grid resolution is a finite positive number of meters.
 pub fn check_resolution(resolution: f64) -> Result<()> {
     if resolution.is_finite() && resolution > 0.0 {
@@ -99,13 +132,7 @@ pub fn cell_indices(points: &[f64], resolution: f64, out: &mut [i64]) -> Result<
     // reports the offset of its first bad coordinate, if any.
     const CHUNK: usize = 8192;
     let convert = |(chunk_no, (src, dst)): (usize, (&[f64], &mut [i64]))| -> Option<usize> {
-        let mut bad = false;
-        for (s, d) in src.iter().zip(dst.iter_mut()) {
-            let c = (s / resolution).floor();
-            bad |= !(-I64_LIMIT..I64_LIMIT).contains(&c);
-            *d = c as i64;
-        }
-        if bad {
+        if floor_chunk(src, dst, resolution) {
             src.iter()
                 .position(|s| cell_index(*s, resolution).is_none())
                 .map(|off| chunk_no * CHUNK + off)
