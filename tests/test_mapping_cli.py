@@ -191,3 +191,26 @@ def test_map_command_progress_bar_can_be_switched_off(drive, tmp_path):
     assert shown.exit_code == 0 and quiet.exit_code == 0, quiet.output
     assert "mapping:" in shown.output and "mapping:" not in quiet.output
     assert "mapped 2 frames" in quiet.output
+
+
+def test_map_command_scores_the_map_against_the_drives_ground_truth(drive, tmp_path, monkeypatch):
+    from mapping_helpers import TinyDriveLoader
+    from uplam.data.ground_truth import GroundTruthMap
+
+    first = CliRunner().invoke(app, ["map", str(drive), "--out", str(tmp_path / "a")])
+    assert first.exit_code == 0, first.output
+    assert not (tmp_path / "a" / "metrics.json").exists()  # the drive has no ground truth
+    # ground truth = the evidential map itself: every score is perfect
+    layers = PanopticMap.load(tmp_path / "a" / "map.npz").layers("evidential")
+    gt = GroundTruthMap(window=layers.window, classes=layers.classes, instances=layers.instances)
+    monkeypatch.setattr(TinyDriveLoader, "gt_map", gt, raising=False)
+    out = tmp_path / "b"
+    result = CliRunner().invoke(app, ["map", str(drive), "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())["mapping"]
+    assert set(metrics) == {"evidential", "log_odds_softmax", "latest"}
+    assert metrics["evidential"]["miou"] == 100.0
+    assert metrics["evidential"]["iou"]["drivable"] == 100.0
+    assert metrics["evidential"]["evaluated_cells"] == int((layers.counts > 0).sum())
+    assert "Map vs ground truth" in result.output and "evidential" in result.output
+    assert json.loads((out / "summary.json").read_text())["files"]["metrics"] == "metrics.json"

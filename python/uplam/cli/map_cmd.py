@@ -19,6 +19,64 @@ METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax o
 IMAGE_MAX_CELLS = 1 << 28
 
 
+def evaluate_against_ground_truth(
+    panoptic_map: Any, ground_truth: Any, cfg: Any
+) -> dict[str, dict[str, Any]]:
+    """Mapping metrics (SPEC 5, as in the demo's Table III) of every aggregator of the map
+    against the drive's ground-truth BEV map; keys as in the demo's ``metrics.json``
+    (``evidential``, ``log_odds_softmax``, ``latest``), percent and meters."""
+    from uplam.evaluation.map_scores import evaluate_map
+    from uplam.mapping.panoptic_map import METHODS
+
+    taxonomy = cfg.taxonomy()
+    scores = {}
+    for method in METHODS:
+        layers = panoptic_map.layers(method, probabilities=False)
+        result = evaluate_map(
+            layers,
+            layers.window,
+            panoptic_map.landmarks,
+            ground_truth,
+            taxonomy,
+            uece_bins=cfg.evaluation.uece_bins,
+            match_iou=cfg.evaluation.pq_match_iou,
+        )
+        scores[method.replace("-", "_")] = result.to_dict()
+    return scores
+
+
+def _print_scores_table(scores: dict[str, dict[str, Any]], cfg: Any) -> None:
+    """The mapping metrics as a rich table on stdout: IoU per class, mIoU, uECE, PQ."""
+    from rich.console import Console
+    from rich.table import Table
+
+    taxonomy = cfg.taxonomy()
+    things = [taxonomy.names[k] for k in taxonomy.thing_ids]
+
+    def pct(value: float | None) -> str:
+        return "-" if value is None else f"{value:.1f}"
+
+    table = Table(title="Map vs ground truth (%)", title_justify="left")
+    table.add_column("aggregation", no_wrap=True)
+    for name in taxonomy.names:
+        table.add_column(f"{name} IoU", justify="right", no_wrap=True)
+    table.add_column("mIoU", justify="right", no_wrap=True)
+    table.add_column("uECE", justify="right", no_wrap=True)
+    for name in things:
+        table.add_column(f"{name} PQ", justify="right", no_wrap=True)
+    for key, entry in scores.items():
+        table.add_row(
+            key.replace("_", "-"),
+            *(pct(entry["iou"][name]) for name in taxonomy.names),
+            pct(entry["miou"]),
+            pct(entry["uece"]),
+            *(pct(entry["pq"][name]) for name in things),
+        )
+    console = Console()
+    console.width = max(console.width, 120)
+    console.print(table)
+
+
 def _fail(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
@@ -160,7 +218,7 @@ def map_command(
     from tqdm import tqdm
 
     from uplam.config import ConfigError, load_config
-    from uplam.data.dataset import gt_poses
+    from uplam.data.dataset import gt_map, gt_poses
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.io import atomic_write_text, create_run_dir
@@ -251,6 +309,12 @@ def map_command(
         )
     files.update(images)
     files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
+    scores = None
+    gt = gt_map(ds)
+    if gt is not None and window.nx * window.ny <= IMAGE_MAX_CELLS:
+        scores = evaluate_against_ground_truth(panoptic_map, gt, cfg)
+        files["metrics"] = run_dir / "metrics.json"
+        atomic_write_text(files["metrics"], json.dumps({"mapping": scores}, indent=2) + "\n")
     summary = {
         "dataset": str(dataset),
         "method": chosen,
@@ -274,6 +338,8 @@ def map_command(
         "files": {k: v.name for k, v in files.items()},
     }
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if scores is not None:
+        _print_scores_table(scores, cfg)
     c = builder.counters
     typer.echo(
         f"mapped {c.frames} frames: {c.integrated} points integrated, {c.dropped} dropped "
