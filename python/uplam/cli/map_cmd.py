@@ -25,21 +25,14 @@ def evaluate_against_ground_truth(
     """Mapping metrics (SPEC 5, as in the demo's Table III) of every aggregator of the map
     against the drive's ground-truth BEV map; keys as in the demo's ``metrics.json``
     (``evidential``, ``log_odds_softmax``, ``latest``), percent and meters."""
-    from uplam.evaluation.map_scores import evaluate_map
+    from uplam.evaluation import evaluate_map_with_config
     from uplam.mapping.panoptic_map import METHODS
 
-    taxonomy = cfg.taxonomy()
     scores = {}
     for method in METHODS:
         layers = panoptic_map.layers(method, probabilities=False)
-        result = evaluate_map(
-            layers,
-            layers.window,
-            panoptic_map.landmarks,
-            ground_truth,
-            taxonomy,
-            uece_bins=cfg.evaluation.uece_bins,
-            match_iou=cfg.evaluation.pq_match_iou,
+        result = evaluate_map_with_config(
+            layers, layers.window, panoptic_map.landmarks, ground_truth, cfg
         )
         scores[method.replace("-", "_")] = result.to_dict()
     return scores

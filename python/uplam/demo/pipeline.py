@@ -32,7 +32,12 @@ from uplam.config.models import UplamConfig
 from uplam.data.frame import Frame
 from uplam.demo.variants import shared_variants, variant_configs
 from uplam.evaluation.instances import footprint_coverage
-from uplam.evaluation.map_scores import MapScores, SubsetMIoU, evaluate_map, subset_mious
+from uplam.evaluation.map_scores import (
+    MapScores,
+    SubsetMIoU,
+    evaluate_map_with_config,
+    subset_mious,
+)
 from uplam.evaluation.perception import PerceptionEvaluator, PerceptionScores
 from uplam.geometry.poses import compose_se2, se2_from_se3
 from uplam.localization.filter import ParticleFilter
@@ -185,14 +190,8 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
                 ).to_dict()
                 for k in taxonomy.thing_ids
             }
-        mapping[key] = evaluate_map(
-            layers,
-            layers.window,
-            panoptic_map.landmarks,
-            gt,
-            taxonomy,
-            uece_bins=config.evaluation.uece_bins,
-            match_iou=config.evaluation.pq_match_iou,
+        mapping[key] = evaluate_map_with_config(
+            layers, layers.window, panoptic_map.landmarks, gt, config
         )
         subsets[key] = subset_mious(layers, layers.window, gt, taxonomy)
     stop()

@@ -12,7 +12,7 @@ as misses. Landmark centers are matched one-to-one per class within ``center_gat
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from scipy import ndimage
@@ -26,6 +26,9 @@ from uplam.evaluation.panoptic import PanopticQuality, panoptic_quality
 from uplam.evaluation.semantic import SemanticIoU, semantic_iou
 from uplam.evaluation.windows import align_to_window
 from uplam.geometry.grid import GridWindow
+
+if TYPE_CHECKING:
+    from uplam.config import UplamConfig
 
 
 class MapLayersLike(Protocol):
@@ -177,6 +180,27 @@ class SubsetMIoU:
             "cells": self.cells,
             "share": round(self.share, 6),
         }
+
+
+def evaluate_map_with_config(
+    layers: MapLayersLike,
+    window: GridWindow,
+    landmarks: LandmarkTable,
+    ground_truth: GroundTruthMap,
+    config: UplamConfig,
+) -> MapScores:
+    """:func:`evaluate_map` with the taxonomy and the protocol settings of ``config``
+    (``evaluation.uece_bins``, ``evaluation.pq_match_iou``): what ``uplam demo`` and
+    ``uplam map`` report."""
+    return evaluate_map(
+        layers,
+        window,
+        landmarks,
+        ground_truth,
+        config.taxonomy(),
+        uece_bins=config.evaluation.uece_bins,
+        match_iou=config.evaluation.pq_match_iou,
+    )
 
 
 def subset_mious(
