@@ -214,3 +214,41 @@ def test_map_command_scores_the_map_against_the_drives_ground_truth(drive, tmp_p
     assert metrics["evidential"]["evaluated_cells"] == int((layers.counts > 0).sum())
     assert "Map vs ground truth" in result.output and "evidential" in result.output
     assert json.loads((out / "summary.json").read_text())["files"]["metrics"] == "metrics.json"
+
+
+def test_resolve_poses_passes_progress_to_sources_that_take_it(tmp_path):
+    ds = TinyDriveLoader(tmp_path)
+    seen = []
+
+    def with_bar(dataset, argument, run_dir, *, progress=True):
+        seen.append(progress)
+        return dataset.gt_poses
+
+    def without_bar(dataset, argument, run_dir):
+        seen.append("called")
+        return dataset.gt_poses
+
+    sources = {"bar": with_bar, "plain": without_bar}
+    resolve_poses("bar", ds, None, sources, progress=False)
+    resolve_poses("bar", ds, None, sources)
+    resolve_poses("plain", ds, None, sources, progress=False)
+    assert seen == [False, True, "called"]
+
+
+def test_map_command_without_perception_fails_before_computing_poses(drive, tmp_path, monkeypatch):
+    from mapping_helpers import TinyDriveLoader
+    from uplam.data import pose_sources
+
+    original = TinyDriveLoader.__getitem__
+
+    def no_perception(self, index):
+        frame = original(self, index)
+        return type(frame)(frame.index, frame.timestamp, frame.points, frame.calibration)
+
+    monkeypatch.setattr(TinyDriveLoader, "__getitem__", no_perception)
+    called = []
+    monkeypatch.setitem(pose_sources.POSE_SOURCES, "slow", lambda *a: called.append(1))
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["map", str(drive), "--out", str(out), "--poses", "slow"])
+    assert result.exit_code != 0 and "no precomputed perception" in result.output
+    assert not called and not out.exists()

@@ -116,12 +116,16 @@ def localize(
             per = resolve_perception(perception)
         from uplam.data.pose_sources import resolve_poses
 
-        reference = None if reference_spec == "dataset" else resolve_poses(reference_spec, ds, None)
+        reference = (
+            None
+            if reference_spec == "dataset"
+            else resolve_poses(reference_spec, ds, None, progress=progress)
+        )
         increments = None
         if odometry != "simulated":
             from uplam.localization import planar_increments
 
-            increments = planar_increments(resolve_poses(odometry, ds, None))
+            increments = planar_increments(resolve_poses(odometry, ds, None, progress=progress))
         localizer = Localizer(global_map, cfg, perception=per)
         runs = localizer.run(
             ds,

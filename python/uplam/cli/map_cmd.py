@@ -252,6 +252,9 @@ def map_command(
         ds = DataloaderRegistry.default().open(dataset, name=dataloader)
         provider = resolve_perception(perception, device)
         kind, _ = parse_pose_spec(poses)
+        if perception == "precomputed" and start < len(ds):
+            # fail before a long pose computation (e.g. KISS-ICP) if the drive has none
+            provider(ds[start])
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(str(exc).strip("'\"")) from None
 
@@ -261,7 +264,7 @@ def map_command(
         if kind == "dataset" and gt_poses(ds) is None:
             pose_table = None  # each frame's own pose, read while mapping
         else:
-            pose_table = resolve_poses(poses, ds, run_dir)
+            pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
     except (ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(str(exc)) from None
 

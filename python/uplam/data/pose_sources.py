@@ -3,7 +3,8 @@
 ``POSE_SOURCES`` maps a kind to a ``"module:function"`` string, imported only when used. Each
 function is called as ``function(dataset, argument, run_dir)`` and returns ``(N, 4, 4)``
 float64 poses world <- vehicle, one per frame of the dataset. ``run_dir`` is the run folder
-(or None), for sources that write files (e.g. an odometry trajectory).
+(or None), for sources that write files (e.g. an odometry trajectory). A function that also
+takes a keyword ``progress`` (bool) gets the caller's choice of progress bars.
 
 Built in:
 
@@ -23,6 +24,7 @@ project registers them here (e.g. ``kiss-icp``).
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -127,8 +129,12 @@ def resolve_poses(
     dataset: Dataset,
     run_dir: Path | None = None,
     sources: Mapping[str, str | PoseSource] | None = None,
+    *,
+    progress: bool = True,
 ) -> np.ndarray:
-    """(N, 4, 4) float64 poses world <- vehicle of ``dataset`` from the source ``spec`` names."""
+    """(N, 4, 4) float64 poses world <- vehicle of ``dataset`` from the source ``spec`` names.
+
+    ``progress`` is passed on to sources that take it (e.g. the bar of KISS-ICP's pass)."""
     table = dict(POSE_SOURCES if sources is None else sources)
     kind, argument = parse_pose_spec(spec)
     try:
@@ -144,4 +150,9 @@ def resolve_poses(
             raise ImportError(
                 f"pose source {kind!r} could not be imported ({exc}); is its extra installed?"
             ) from exc
-    return check_poses(fn(dataset, argument, run_dir), len(dataset), f"pose source {kind!r}")
+    call: Callable[..., np.ndarray] = fn  # the keyword is optional for a source
+    if "progress" in inspect.signature(fn).parameters:
+        poses = call(dataset, argument, run_dir, progress=progress)
+    else:
+        poses = call(dataset, argument, run_dir)
+    return check_poses(poses, len(dataset), f"pose source {kind!r}")

@@ -67,7 +67,8 @@ def fleet_map(
                 ds = registry.open(path, name=dataloader)
                 n = len(ds)
                 end = n if stop is None else min(stop, n)
-                table = resolve_poses(poses, ds, run_dir / f"drive{d}")[min(start, end) : end]
+                table = resolve_poses(poses, ds, run_dir / f"drive{d}", progress=progress)
+                table = table[min(start, end) : end]
             specs.append(
                 DriveSpec(
                     str(path),

@@ -81,8 +81,11 @@ def sweep_timestamps(points: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 - np.arctan2(points[:, 1], points[:, 0]) / np.pi)
 
 
-def kiss_icp_poses(dataset: Dataset, argument: str = "", run_dir: Path | None = None) -> np.ndarray:
-    """Vehicle poses (N, 4, 4) float64 from KISS-ICP LiDAR odometry (see the module docstring).
+def kiss_icp_poses(
+    dataset: Dataset, argument: str = "", run_dir: Path | None = None, *, progress: bool = True
+) -> np.ndarray:
+    """Vehicle poses (N, 4, 4) float64 from KISS-ICP LiDAR odometry (see the module docstring);
+    ``progress``: show a bar over the scans.
 
     Raises ImportError with an install hint when kiss-icp is missing, ValueError on a bad
     option or an empty dataset.
@@ -133,7 +136,7 @@ def kiss_icp_poses(dataset: Dataset, argument: str = "", run_dir: Path | None = 
     odometry = KissICP(config=config)
     lidar_poses = np.empty((n, 4, 4), dtype=np.float64)
     dropped = 0
-    for i in tqdm(range(n), desc="kiss-icp odometry", unit="scan"):
+    for i in tqdm(range(n), desc="kiss-icp odometry", unit="scan", disable=not progress):
         pts = np.asarray(load(i))[:, :3].astype(np.float64)
         finite = np.isfinite(pts).all(axis=1)
         dropped += int((~finite).sum())
