@@ -81,8 +81,8 @@ def _png_bytes(array: np.ndarray) -> bytes:
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
     buf = io.BytesIO()
-    # numpy's stub types ** keys as its allow_pickle flag
-    (np.savez_compressed if compress else np.savez)(buf, **arrays)  # type: ignore[arg-type]
+    named: dict[str, Any] = dict(arrays)  # numpy's stub would read a key as allow_pickle
+    (np.savez_compressed if compress else np.savez)(buf, **named)
     return buf.getvalue()
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import io
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -100,7 +101,8 @@ def save_prediction(
             raise ValueError(f"logits: expected (H, W, K + 1), got {lg.shape}")
         arrays["logits"] = lg
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub: ** vs allow_pickle
+    named: dict[str, Any] = dict(arrays)  # numpy's stub would read a key as allow_pickle
+    np.savez_compressed(buf, **named)
     paths = [out / f"{stem}.npz"]
     atomic_write_bytes(paths[0], buf.getvalue())
     colors = taxonomy.colorize(arrays["classes"])
