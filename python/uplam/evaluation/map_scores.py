@@ -115,6 +115,19 @@ def _class_of_segments(
     return out
 
 
+def _on_ground_truth(
+    layers: MapLayersLike, window: GridWindow, ground_truth: GroundTruthMap
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A map's classes, counts and uncertainty over the ground truth's window (unobserved
+    outside the map's window), and the evaluated cells: observed in the map and known in the
+    ground truth."""
+    gw = ground_truth.window
+    classes = align_to_window(layers.classes, window, gw, VOID_ID)
+    counts = align_to_window(layers.counts, window, gw, 0)
+    uncertainty = align_to_window(layers.uncertainty, window, gw, 1.0)
+    return classes, counts, uncertainty, (counts > 0) & ground_truth.known
+
+
 def evaluate_map(
     layers: MapLayersLike,
     window: GridWindow,
@@ -129,12 +142,9 @@ def evaluate_map(
 ) -> MapScores:
     """Score one map's layers (over ``window``) against ``ground_truth``."""
     gw = ground_truth.window
-    classes = align_to_window(layers.classes, window, gw, VOID_ID)
-    counts = align_to_window(layers.counts, window, gw, 0)
-    uncertainty = align_to_window(layers.uncertainty, window, gw, 1.0)
+    classes, _, uncertainty, evaluate = _on_ground_truth(layers, window, ground_truth)
     instances = align_to_window(layers.instances, window, gw, 0)
 
-    evaluate = (counts > 0) & ground_truth.known
     semantic = semantic_iou(classes, ground_truth.classes, evaluate, taxonomy.num_classes)
 
     correct = classes[evaluate] == ground_truth.classes[evaluate]
@@ -218,11 +228,7 @@ def subset_mious(
     A diagnostic, not a SPEC 5 metric: it says whether the errors of a map sit in the cells
     it saw once or marked uncertain (share = subset cells / evaluated cells).
     """
-    gw = ground_truth.window
-    classes = align_to_window(layers.classes, window, gw, VOID_ID)
-    counts = align_to_window(layers.counts, window, gw, 0)
-    uncertainty = align_to_window(layers.uncertainty, window, gw, 1.0)
-    evaluate = (counts > 0) & ground_truth.known
+    classes, counts, uncertainty, evaluate = _on_ground_truth(layers, window, ground_truth)
     total = int(evaluate.sum())
     out = []
     for name, keep in (
