@@ -19,7 +19,7 @@ METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax o
 IMAGE_MAX_CELLS = 1 << 28
 
 
-def evaluate_against_ground_truth(
+def _evaluate_against_ground_truth(
     panoptic_map: Any, ground_truth: Any, cfg: Any
 ) -> dict[str, dict[str, Any]]:
     """Mapping metrics (SPEC 5, as in the demo's Table III) of every aggregator of the map
@@ -308,7 +308,7 @@ def map_command(
     scores = None
     gt = gt_map(ds)
     if gt is not None and window.nx * window.ny <= IMAGE_MAX_CELLS:
-        scores = evaluate_against_ground_truth(panoptic_map, gt, cfg)
+        scores = _evaluate_against_ground_truth(panoptic_map, gt, cfg)
         files["metrics"] = run_dir / "metrics.json"
         atomic_write_text(files["metrics"], json.dumps({"mapping": scores}, indent=2) + "\n")
     summary = {
