@@ -3,7 +3,8 @@
 A vehicle drives along a curved road (1 m per frame, 10 Hz); every frame is one scan of
 130,000 augmented points within 40 m, in the order a spinning LiDAR delivers them (64 rings,
 ranges 2.5..40 m, each ring by azimuth). Both sides do the same work per point: LiDAR -> world,
-cell index, evidence sums + count (evidential), sums of log(q / (1 - q)) (log-odds-softmax),
+cell index, evidence sums + count (evidential), sums of the given log-odds log(q / (1 - q))
+(log-odds-softmax; computed from the logits at association, outside both timings),
 the latest measurement by (timestamp, S) (latest).
 
 - Rust: ``MapBuilder.integrate_points`` (the package's per-frame integration, sparse tiles,
@@ -32,7 +33,7 @@ from uplam.mapping import AssociationCounts, AugmentedPoints, MapBuilder
 
 K = 4
 RES = 0.1
-Q_MIN = 2.0**-24
+LOG_ODDS_MAX = 16384.0
 
 
 def make_scan(rng: np.random.Generator, n: int) -> AugmentedPoints:
@@ -46,13 +47,13 @@ def make_scan(rng: np.random.Generator, n: int) -> AugmentedPoints:
     logits = rng.normal(0.0, 2.0, (m, K))
     alpha = (np.logaddexp(0.0, logits) + 1.0).astype(np.float32)
     q = np.exp(logits - logits.max(axis=1, keepdims=True))
-    q = (q / q.sum(axis=1, keepdims=True)).astype(np.float32)
+    q = q / q.sum(axis=1, keepdims=True)
     return AugmentedPoints(
         points=pts.astype(np.float32),
         alpha=alpha,
         uncertainty=(K / alpha.sum(axis=1)).astype(np.float32),
         instance=np.zeros(m, np.int32),
-        softmax=q,
+        log_odds=np.log(q / (1 - q)).astype(np.float32),
         camera=np.zeros(m, np.int16),
         source_index=np.arange(m, dtype=np.int64),
         cameras=("front",),
@@ -91,8 +92,7 @@ class NumpyGrid:
         ix = np.floor(x / RES).astype(np.int64) - self.ix0
         iy = np.floor(y / RES).astype(np.int64) - self.iy0
         flat = iy * self.nx + ix
-        q = np.clip(aug.softmax.astype(np.float64), Q_MIN, 1 - Q_MIN)
-        lo = np.log(q / (1 - q))
+        lo = np.clip(aug.log_odds.astype(np.float64), -LOG_ODDS_MAX, LOG_ODDS_MAX)
         alpha = aug.alpha.astype(np.float64)
         if self.variant == "add.at":
             np.add.at(self.count, flat, 1)
@@ -149,7 +149,7 @@ def main() -> None:
     def kernel() -> None:
         g = _core.PanopticGrid(cfg.mapping.resolution_m, cfg.mapping.tile_size_cells, K)
         for aug, pose, ts in frames:
-            g.integrate(aug.points, pose, aug.alpha, aug.softmax, None, ts)
+            g.integrate(aug.points, pose, aug.alpha, aug.log_odds, None, ts)
 
     # a first (warm-up) run gives the drive's window, for the dense NumPy arrays
     rust()

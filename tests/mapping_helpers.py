@@ -15,7 +15,20 @@ import numpy as np
 from uplam.data import Calibration, CameraCalibration, Frame, PerceptionImage
 from uplam.geometry import se3_from_se2
 
-Q_MIN = 2.0**-24
+LOG_ODDS_MAX = 16384.0
+
+
+def plain_log_odds(per, row, col):
+    """log(q / (1 - q)) of the pixel's softmax q, straight from the definition in float64
+    (logits: the kept ones, else softplus^-1(alpha - 1))."""
+    if per.logits is not None:
+        o = per.logits[row, col].astype(np.float64)
+    else:
+        o = np.log(np.expm1(per.alpha[row, col].astype(np.float64) - 1.0))
+    q = np.exp(o - o.max())
+    q = q / q.sum()
+    return np.log(q / (1.0 - q))
+
 
 # camera z forward = lidar x; camera x right = -lidar y; camera y down = -lidar z
 LIDAR_TO_CAM = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=float)
@@ -57,11 +70,11 @@ def transform_rows(pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 # association --------------------------------------------------------------------------------
 def reference_associate(points, perception, calibration, max_range):
-    """Per-point loop of SPEC 2. Returns (kept rows, per-row (alpha, u, l, q, cam), counts)."""
+    """Per-point loop of SPEC 2. Returns (kept rows, per-row (alpha, u, l, log-odds, cam),
+    counts)."""
     names = [n for n in calibration.cameras if n in perception]
     counts = dict(non_finite=0, out_of_range=0, behind_cameras=0, outside_images=0, void=0)
     kept, values = [], []
-    softmax = {n: perception[n].softmax_probabilities() for n in names}
     uncertainty = {n: perception[n].uncertainty for n in names}
     for i, p in enumerate(np.asarray(points, np.float64)[:, :3]):
         if not np.all(np.isfinite(p)):
@@ -98,7 +111,7 @@ def reference_associate(points, perception, calibration, max_range):
         per = perception[name]
         kept.append(i)
         values.append(
-            (per.alpha[row, col], unc, per.instance[row, col], softmax[name][row, col], ci)
+            (per.alpha[row, col], unc, per.instance[row, col], plain_log_odds(per, row, col), ci)
         )
     counts["total"] = len(points)
     counts["associated"] = len(kept)
@@ -117,20 +130,19 @@ def _replaces(ts_a, alpha_a, ts_b, alpha_b):
 
 
 def reference_aggregate(frames, resolution):
-    """frames: list of (points (N,3), pose_world_lidar, alpha (N,K), q (N,K), timestamp).
+    """frames: list of (points (N,3), pose_world_lidar, alpha (N,K), log-odds (N,K), timestamp).
 
     Returns {(ix, iy): dict(count, ev (K,), lo (K,), latest_alpha, latest_ts)} in float64.
     """
     cells: dict = {}
-    for pts, pose, alpha, q, ts in frames:
+    for pts, pose, alpha, log_odds, ts in frames:
         world = transform_rows(pose, pts)
         for j in range(pts.shape[0]):
             if not np.all(np.isfinite(world[j])):
                 continue
             key = (math.floor(world[j, 0] / resolution), math.floor(world[j, 1] / resolution))
             a = alpha[j].astype(np.float32)
-            qq = np.clip(q[j].astype(np.float64), Q_MIN, 1 - Q_MIN)
-            lo = np.log(qq / (1 - qq))
+            lo = np.clip(log_odds[j].astype(np.float64), -LOG_ODDS_MAX, LOG_ODDS_MAX)
             c = cells.get(key)
             if c is None:
                 cells[key] = dict(

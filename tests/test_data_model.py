@@ -90,6 +90,23 @@ def test_perception_from_logits(logits):
     assert per.perception_vectors().shape == (3, 4, 6)
 
 
+def test_softmax_log_odds_are_exact_where_float_softmax_saturates():
+    from uplam.data.perception_image import softmax_log_odds
+
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 3, size=(50, 4))
+    q = np.exp(logits - logits.max(axis=1, keepdims=True))
+    q = q / q.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(softmax_log_odds(logits), np.log(q / (1 - q)), rtol=1e-9)
+    # q rounds to 1 (and to 0) here, yet log(q / (1 - q)) = o_k - logsumexp_{j != k} o_j
+    big = softmax_log_odds(np.array([800.0, 0.0, 0.0, -5.0]))
+    expected_top = 800.0 - np.log(2.0 + np.exp(-5.0))
+    np.testing.assert_allclose(big, [expected_top, -800.0, -800.0, -805.0], rtol=1e-12)
+    per = PerceptionImage.from_logits(np.array([[[30.0, 0.0, 0.0, 0.0]]], np.float32))
+    assert per.softmax_log_odds()[0, 0, 0] == pytest.approx(30.0 - np.log(3.0), rel=1e-9)
+    assert np.all(np.isposinf(softmax_log_odds(np.zeros((3, 1)))))  # one class: q = 1
+
+
 def test_softmax_recovered_from_evidence_alone():
     rng = np.random.default_rng(0)
     logits = rng.normal(0, 3, size=(5, 5, 4)).astype(np.float32)

@@ -138,7 +138,10 @@ def test_incomplete_foreign_and_newer_stores(store, tmp_path):
     _edit_header(store.path, complete=True, version=99)
     with pytest.raises(TileStoreError, match="version 99"):
         TileStore(store.path)
-    _edit_header(store.path, version=1, format="something-else")
+    _edit_header(store.path, version=1)
+    with pytest.raises(TileStoreError, match=r"format version 1 .* rebuild the store"):
+        TileStore(store.path)
+    _edit_header(store.path, version=2, format="something-else")
     with pytest.raises(TileStoreError, match="not a uplam-tile-store"):
         TileStore(store.path)
     with pytest.raises(TileStoreError, match="no such tile store"):

@@ -25,14 +25,14 @@ def augmented(rng, n, k=4, spread=6.0, instances=False):
     alpha = (1.0 + rng.gamma(1.0, 3.0, size=(n, k))).astype(np.float32)
     logits = rng.normal(0, 3, size=(n, k))
     q = np.exp(logits - logits.max(axis=1, keepdims=True))
-    q = (q / q.sum(axis=1, keepdims=True)).astype(np.float32)
+    q = q / q.sum(axis=1, keepdims=True)
     pts = np.c_[rng.uniform(-spread, spread, (n, 2)), rng.uniform(-1, 1, n)].astype(np.float32)
     return AugmentedPoints(
         points=pts,
         alpha=alpha,
         uncertainty=(k / alpha.sum(axis=1)).astype(np.float32),
         instance=np.zeros(n, np.int32),
-        softmax=q,
+        log_odds=np.log(q / (1 - q)).astype(np.float32),
         camera=np.zeros(n, np.int16),
         source_index=np.arange(n, dtype=np.int64),
         cameras=("front",),
@@ -63,7 +63,7 @@ def test_all_aggregators_match_the_reference(seed, equal_times):
     frames = random_frames(rng, 5, 300, equal_times)
     m = build(frames).map
     ref = reference_aggregate(
-        [(a.points, pose, a.alpha, a.softmax, t) for a, pose, t in frames], 0.5
+        [(a.points, pose, a.alpha, a.log_odds, t) for a, pose, t in frames], 0.5
     )
     assert m.num_cells == len(ref)
     for method in METHODS:
@@ -233,7 +233,7 @@ def test_latest_keeps_the_newest_measurement():
             np.maximum(aug.alpha * np.float32(scale), 1).astype(np.float32),
             aug.uncertainty,
             aug.instance,
-            aug.softmax,
+            aug.log_odds,
             aug.camera,
             aug.source_index,
             aug.cameras,
@@ -258,7 +258,7 @@ def test_wrong_shapes_raise_value_errors_naming_the_argument():
         g.integrate(np.zeros((3, 2), np.float32), np.eye(4), a, a, None, 0.0)
     with pytest.raises(ValueError, match="alpha"):
         g.integrate(pts, np.eye(4), np.zeros((3, 5), np.float32), a, None, 0.0)
-    with pytest.raises(ValueError, match="softmax"):
+    with pytest.raises(ValueError, match="log_odds"):
         g.integrate(pts, np.eye(4), a, a.astype(np.float64), None, 0.0)
     with pytest.raises(ValueError, match="instances"):
         g.integrate(pts, np.eye(4), a, a, np.zeros(2, np.int32), 0.0)
@@ -308,7 +308,7 @@ def test_memory_per_observed_cell_stays_within_budget():
                 "alpha",
                 "uncertainty",
                 "instance",
-                "softmax",
+                "log_odds",
                 "camera",
                 "source_index",
                 "cameras",
@@ -337,7 +337,7 @@ def test_from_raw_cells_round_trip_and_rejects_bad_values():
 @settings(max_examples=40, deadline=None)
 @given(
     n=st.integers(0, 6),
-    shapes=st.sampled_from(["points", "alpha", "softmax", "instances", "pose"]),
+    shapes=st.sampled_from(["points", "alpha", "log_odds", "instances", "pose"]),
     delta=st.integers(1, 3),
     extra_axis=st.booleans(),
 )
@@ -349,7 +349,7 @@ def test_any_wrong_shape_raises_a_value_error_naming_the_argument(n, shapes, del
         "points": np.zeros((n, 3), np.float32),
         "pose": np.eye(4),
         "alpha": np.full((n, 4), 2.0, np.float32),
-        "softmax": np.full((n, 4), 0.25, np.float32),
+        "log_odds": np.full((n, 4), -1.1, np.float32),
         "instances": np.zeros(n, np.int32),
     }
     good = args[shapes]
@@ -361,6 +361,52 @@ def test_any_wrong_shape_raises_a_value_error_naming_the_argument(n, shapes, del
     name = "pose_world_lidar" if shapes == "pose" else shapes
     with pytest.raises(ValueError, match=name):
         g.integrate(
-            args["points"], args["pose"], args["alpha"], args["softmax"], args["instances"], 0.0
+            args["points"], args["pose"], args["alpha"], args["log_odds"], args["instances"], 0.0
         )
     assert g.num_cells == 0
+
+
+def test_confident_measurements_keep_their_log_odds():
+    # SPEC 3 adds log(q / (1 - q)) per measurement. As float32 probabilities both of these
+    # would round to q = 1 and add the same capped 16.6, a tie; the exact log-odds (27.6 - ln 3
+    # against 18.8 - ln 3) let the more confident measurement win, as the formula says.
+    from uplam.data.perception_image import softmax_log_odds
+
+    logits = np.array([[13.8, -13.8, -13.8, -13.8], [-13.8, 5.0, -13.8, -13.8]])
+    log_odds = softmax_log_odds(logits)
+    alpha = (np.logaddexp(0.0, logits) + 1.0).astype(np.float32)
+    b = MapBuilder(config())
+    for j in range(2):
+        aug = AugmentedPoints(
+            points=np.full((1, 3), 0.1, np.float32),
+            alpha=alpha[j : j + 1],
+            uncertainty=(4 / alpha[j : j + 1].sum(axis=1)).astype(np.float32),
+            instance=np.zeros(1, np.int32),
+            log_odds=log_odds[j : j + 1].astype(np.float32),
+            camera=np.zeros(1, np.int16),
+            source_index=np.zeros(1, np.int64),
+            cameras=("front",),
+            counts=AssociationCounts(total=1, associated=1),
+        )
+        b.integrate_points(aug, np.eye(4), 0.1 * j)
+    cell = b.map.cells("log-odds-softmax")
+    sums = log_odds.sum(axis=0)
+    p = np.exp(sums - sums.max())
+    np.testing.assert_allclose(cell.probabilities[0], p / p.sum(), rtol=1e-5, atol=1e-7)
+    assert cell.classes[0] == 0 and cell.probabilities[0, 0] > 0.999
+
+
+def test_log_odds_beyond_the_clamp_are_clamped_not_dropped():
+    from uplam.mapping.association import pixel_log_odds
+    from uplam.mapping.quantization import LOG_ODDS_MAX
+
+    per = PerceptionImage(
+        alpha=np.full((1, 2, 3), 2.0, np.float32),
+        instance=np.zeros((1, 2), np.int32),
+        valid=np.ones((1, 2), bool),
+        logits=np.array([[[1e6, 0.0, 0.0], [800.0, 0.0, 0.0]]], np.float32),
+    )
+    lo = pixel_log_odds(per, np.array([0, 0]), np.array([0, 1]))
+    assert lo.dtype == np.float32
+    np.testing.assert_array_equal(lo[0], [LOG_ODDS_MAX, -LOG_ODDS_MAX, -LOG_ODDS_MAX])
+    np.testing.assert_allclose(lo[1], [800.0 - np.log(2.0), -800.0, -800.0], rtol=1e-6)

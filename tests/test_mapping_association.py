@@ -34,7 +34,7 @@ def test_parity_with_reference(seed):
     np.testing.assert_allclose(aug.alpha, alpha, rtol=1e-5)
     np.testing.assert_allclose(aug.uncertainty, [v[1] for v in values], rtol=1e-5)
     np.testing.assert_array_equal(aug.instance, [v[2] for v in values])
-    np.testing.assert_allclose(aug.softmax, np.array([v[3] for v in values]), rtol=1e-5)
+    np.testing.assert_allclose(aug.log_odds, np.array([v[3] for v in values]), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(aug.camera, [v[4] for v in values])
     vec = aug.as_array()
     assert vec.shape == (len(kept), 3 + 4 + 2)
@@ -156,7 +156,7 @@ def test_augmented_points_check_and_cast_their_arrays():
     assert aug.alpha.dtype == np.float32 and aug.instance.dtype == np.int32
     assert not aug.alpha.flags.writeable and alpha.flags.writeable
     assert aug.cameras == ("front",)
-    with pytest.raises(ValueError, match="softmax"):
+    with pytest.raises(ValueError, match="log_odds"):
         AugmentedPoints(
             np.zeros((n, 3)),
             alpha,

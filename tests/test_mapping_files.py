@@ -62,8 +62,9 @@ def test_round_trip_is_exact(sign_map, tmp_path):
     with np.load(path, allow_pickle=False) as npz:
         assert npz["cells/counts"].sum() == sign_map.cells().counts.sum()
     header = read_header(path)
-    assert header["format"] == "uplam-panoptic-map" and header["version"] == 1
+    assert header["format"] == "uplam-panoptic-map" and header["version"] == 2
     assert header["quantization"]["evidence_frac_bits"] == 20
+    assert header["quantization"]["log_odds_frac_bits"] == 24
 
 
 def test_cells_are_grouped_by_tile(sign_map, tmp_path):
@@ -143,7 +144,8 @@ def test_bad_headers_and_arrays_raise_clear_errors(sign_map, tmp_path):
     path = sign_map.save(tmp_path / "m.npz")
     header = read_header(path)
     cases = {
-        "newer": ({**header, "version": 2}, None, None, "newer uplam"),
+        "newer": ({**header, "version": 3}, None, None, "newer uplam"),
+        "version 1": ({**header, "version": 1}, None, None, r"format version 1 .* rebuild"),
         "other format": ({**header, "format": "x"}, None, None, "not a uplam-panoptic-map"),
         "no header": (None, HEADER_NAME, None, "no header.json"),
         "missing array": (None, "cells/counts.npy", None, "cells/counts is missing"),

@@ -45,7 +45,7 @@ def instance_points(rng, n_inst=6, k=4):
         alpha=alpha,
         uncertainty=(k / alpha.sum(axis=1)).astype(np.float32),
         instance=np.array([r[3] for r in rows], np.int32),
-        softmax=(alpha / alpha.sum(axis=1, keepdims=True)).astype(np.float32),
+        log_odds=np.log(alpha / (alpha.sum(axis=1, keepdims=True) - alpha)).astype(np.float32),
         camera=np.array([r[2] for r in rows], np.int16),
         source_index=np.arange(len(rows), dtype=np.int64),
         cameras=("a", "b"),

@@ -15,8 +15,8 @@ __all__ = [
     "EVIDENCE_FRAC_BITS",
     "GRID_VOID_ID",
     "LOG_ODDS_FRAC_BITS",
+    "LOG_ODDS_MAX",
     "MAX_CELL_COUNT",
-    "SOFTMAX_CLAMP",
     "InvalidParameterError",
     "PanopticGrid",
     "ShapeError",
@@ -231,7 +231,7 @@ GRID_VOID_ID: int
 EVIDENCE_FRAC_BITS: int
 LOG_ODDS_FRAC_BITS: int
 ALPHA_MAX: float
-SOFTMAX_CLAMP: float
+LOG_ODDS_MAX: float
 MAX_CELL_COUNT: int
 
 @final
@@ -258,11 +258,11 @@ class PanopticGrid:
         points: npt.NDArray[np.float32],
         pose_world_lidar: npt.NDArray[np.float64],
         alpha: npt.NDArray[np.float32],
-        softmax: npt.NDArray[np.float32],
+        log_odds: npt.NDArray[np.float32],
         instances: npt.NDArray[np.int32] | None,
         timestamp: float,
     ) -> dict[str, int]:
-        """(N, 3) points, (4, 4) pose, (N, K) alpha and softmax, (N,) ids -> counts."""
+        """(N, 3) points, (4, 4) pose, (N, K) alpha and log(q / (1 - q)), (N,) ids -> counts."""
     def remap_instances(
         self, remap_from: npt.NDArray[np.int32], remap_to: npt.NDArray[np.int32]
     ) -> None: ...

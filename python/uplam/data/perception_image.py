@@ -26,6 +26,23 @@ def inverse_softplus(y: np.ndarray) -> np.ndarray:
     return y + np.log(-np.expm1(-y))
 
 
+def softmax_log_odds(logits: np.ndarray) -> np.ndarray:
+    """``log(q^k / (1 - q^k))`` of ``q = softmax(o)`` over the last axis, float64, computed as
+    ``o_k - logsumexp_{j != k} o_j``: exact where q itself would round to 0 or 1 (a float32 q
+    is 1 once ``1 - q < 2^-25``). With one class, q = 1 and the result is +inf."""
+    o = np.asarray(logits, dtype=np.float64)
+    k = o.shape[-1]
+    if k < 2:
+        return np.full(o.shape, np.inf)
+    out = np.empty(o.shape, np.float64)
+    for c in range(k):
+        others = np.concatenate([o[..., :c], o[..., c + 1 :]], axis=-1)
+        top = others.max(axis=-1, keepdims=True)
+        lse = top[..., 0] + np.log(np.exp(others - top).sum(axis=-1))
+        out[..., c] = o[..., c] - lse
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class PerceptionImage:
     """Evidential panoptic perception of one image.
@@ -35,7 +52,7 @@ class PerceptionImage:
     valid: (H, W) bool; False marks void pixels (none of the K classes: no information).
     logits: optional (H, W, K) float32 raw logits o; kept when known because recovering
         them from float32 alpha loses precision for very negative logits. The log-odds
-        baseline's softmax uses them when present.
+        baseline uses them when present.
     """
 
     alpha: np.ndarray
@@ -146,14 +163,21 @@ class PerceptionImage:
 
     def softmax_probabilities(self) -> np.ndarray:
         """q^k = softmax(o)^k, (H, W, K) float32, from the logits (or alpha if none were kept)."""
-        o = (
-            self.logits.astype(np.float64)
-            if self.logits is not None
-            else inverse_softplus(self.alpha.astype(np.float64) - 1.0)
-        )
+        o = self.logits_or_recovered()
         o = o - o.max(axis=2, keepdims=True)
         e = np.exp(o)
         return (e / e.sum(axis=2, keepdims=True)).astype(np.float32)
+
+    def logits_or_recovered(self) -> np.ndarray:
+        """The logits o, (H, W, K) float64: the kept ones, else ``softplus^-1(alpha - 1)``."""
+        if self.logits is not None:
+            return self.logits.astype(np.float64)
+        return inverse_softplus(self.alpha.astype(np.float64) - 1.0)
+
+    def softmax_log_odds(self) -> np.ndarray:
+        """``log(q / (1 - q))`` of the softmax probabilities, (H, W, K) float64 (see
+        :func:`softmax_log_odds`): what the log-odds baseline adds per measurement."""
+        return softmax_log_odds(self.logits_or_recovered())
 
     def class_map(self) -> np.ndarray:
         """Argmax class per pixel, (H, W) uint8, ``VOID_ID`` where invalid."""

@@ -2,7 +2,7 @@
 
 A map too large for memory is written block by block (by the workers that merged the blocks)
 and read window by window; a window reads only the chunks of the tiles it touches. The layout
-(format ``uplam-tile-store``, version 1) is described in docs/scaling.md:
+(format ``uplam-tile-store``, version 2) is described in docs/scaling.md:
 
 - six cell arrays over the bounding box of the observed tiles, ``(NY, NX)`` or
   ``(NY, NX, K)``, chunks of one tile (``T x T`` cells): ``counts`` uint32, ``evidence``
@@ -44,7 +44,7 @@ from uplam.distributed.partial import (
 )
 from uplam.geometry.grid import GridWindow
 from uplam.mapping.landmarks import LandmarkData
-from uplam.mapping.map_file import quantization
+from uplam.mapping.map_file import OLD_VERSION_REASON, quantization
 from uplam.mapping.panoptic_map import (
     RAW_FIELDS,
     MapLayers,
@@ -53,7 +53,7 @@ from uplam.mapping.panoptic_map import (
 )
 
 STORE_FORMAT = "uplam-tile-store"
-STORE_FORMAT_VERSION = 1
+STORE_FORMAT_VERSION = 2
 ATTRIBUTE = "uplam"
 INDEX_CHUNK_ROWS = 1 << 16
 
@@ -398,6 +398,8 @@ class TileStore:
                 f"format version {version} was written by a newer uplam; this uplam "
                 f"({__version__}) reads versions up to {STORE_FORMAT_VERSION}"
             )
+        if version < STORE_FORMAT_VERSION:
+            raise self._fail(OLD_VERSION_REASON.replace("the map", "the store"))
         if header.get("complete") is not True:
             raise self._fail("incomplete: the build that wrote it did not finish")
         if header.get("quantization") != quantization():

@@ -5,7 +5,9 @@ For a point p (LiDAR frame) and a camera with intrinsics K and extrinsics T = T_
 covers [0, 1) x [0, 1)). A point is kept when it is finite, its range ``|p|`` (LiDAR frame) is
 <= ``max_range_m``, it lies in front of (depth x2 > 0) and inside at least one camera image, and
 at least one such pixel is valid (not void). It then carries that pixel's perception vector
-``(alpha_1..alpha_K, u, l)`` and the softmax probabilities q (for the log-odds baseline).
+``(alpha_1..alpha_K, u, l)`` and the log-odds ``log(q / (1 - q))`` of the softmax probabilities
+q of the same logits (for the log-odds baseline), computed in float64 from the logits so that
+confident pixels keep their value (clamped to +-``LOG_ODDS_MAX`` = 16384).
 
 Several cameras: among the cameras whose image holds the point at a valid pixel, the one with
 the lowest u = K / S wins; equal u: the camera listed first in the calibration. Void pixels
@@ -26,7 +28,8 @@ import numpy as np
 
 from uplam._validation import as_array, readonly
 from uplam.data.calibration import Calibration
-from uplam.data.perception_image import PerceptionImage, inverse_softplus
+from uplam.data.perception_image import PerceptionImage, inverse_softplus, softmax_log_odds
+from uplam.mapping.quantization import LOG_ODDS_MAX
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,8 @@ class AugmentedPoints:
     alpha: (M, K) float32 Dirichlet parameters of the chosen pixel.
     uncertainty: (M,) float32 u = K / S of that pixel.
     instance: (M,) int32 instance id l of that pixel (0 = none; ids are per camera image).
-    softmax: (M, K) float32 softmax probabilities q of that pixel's logits.
+    log_odds: (M, K) float32 ``log(q / (1 - q))`` of the softmax probabilities q of that
+        pixel's logits, clamped to +-``LOG_ODDS_MAX`` (:func:`pixel_log_odds`).
     camera: (M,) int16 index into ``cameras`` of the chosen camera.
     source_index: (M,) int64 row of each point in the input scan (increasing).
     cameras: camera names, in calibration order.
@@ -73,7 +77,7 @@ class AugmentedPoints:
     alpha: np.ndarray
     uncertainty: np.ndarray
     instance: np.ndarray
-    softmax: np.ndarray
+    log_odds: np.ndarray
     camera: np.ndarray
     source_index: np.ndarray
     cameras: tuple[str, ...]
@@ -91,7 +95,7 @@ class AugmentedPoints:
             "alpha": ((m, k), np.float32),
             "uncertainty": ((m,), np.float32),
             "instance": ((m,), np.int32),
-            "softmax": ((m, k), np.float32),
+            "log_odds": ((m, k), np.float32),
             "camera": ((m,), np.int16),
             "source_index": ((m,), np.int64),
         }
@@ -135,7 +139,7 @@ class AugmentedPoints:
             alpha=np.zeros((0, k), np.float32),
             uncertainty=np.zeros(0, np.float32),
             instance=np.zeros(0, np.int32),
-            softmax=np.zeros((0, k), np.float32),
+            log_odds=np.zeros((0, k), np.float32),
             camera=np.zeros(0, np.int16),
             source_index=np.zeros(0, np.int64),
             cameras=cameras,
@@ -143,17 +147,15 @@ class AugmentedPoints:
         )
 
 
-def pixel_softmax(per: PerceptionImage, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """q at the given pixels, (M, K) float32: the same numbers as
-    ``per.softmax_probabilities()[rows, cols]`` without computing the whole image."""
+def pixel_log_odds(per: PerceptionImage, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``log(q / (1 - q))`` at the given pixels, (M, K) float32, clamped to +-``LOG_ODDS_MAX``:
+    ``per.softmax_log_odds()[rows, cols]`` without computing the whole image."""
     o = (
         per.logits[rows, cols].astype(np.float64)
         if per.logits is not None
         else inverse_softplus(per.alpha[rows, cols].astype(np.float64) - 1.0)
     )
-    o = o - o.max(axis=1, keepdims=True)
-    e = np.exp(o)
-    return (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+    return np.clip(softmax_log_odds(o), -LOG_ODDS_MAX, LOG_ODDS_MAX).astype(np.float32)
 
 
 def _check_perception(
@@ -265,7 +267,7 @@ def associate(
     sel = np.flatnonzero(chosen)
     m = sel.size
     alpha = np.empty((m, k), np.float32)
-    softmax = np.empty((m, k), np.float32)
+    log_odds = np.empty((m, k), np.float32)
     instance = np.empty(m, np.int32)
     for ci, name in enumerate(names):
         mine = np.flatnonzero(best_cam[sel] == ci)
@@ -274,7 +276,7 @@ def associate(
         per = perception[name]
         rows, cols = best_row[sel[mine]], best_col[sel[mine]]
         alpha[mine] = per.alpha[rows, cols]
-        softmax[mine] = pixel_softmax(per, rows, cols)
+        log_odds[mine] = pixel_log_odds(per, rows, cols)
         instance[mine] = per.instance[rows, cols]
     source = cand[sel]
     return AugmentedPoints(
@@ -284,7 +286,7 @@ def associate(
         alpha=alpha,
         uncertainty=best_u[sel].copy(),
         instance=instance,
-        softmax=softmax,
+        log_odds=log_odds,
         camera=best_cam[sel].copy(),
         source_index=source.astype(np.int64),
         cameras=tuple(names),

@@ -232,7 +232,7 @@ class MapBuilder:
             augmented.points,
             pose,
             augmented.alpha,
-            augmented.softmax,
+            augmented.log_odds,
             ids,
             ts,
         )

@@ -29,20 +29,23 @@ from uplam import __version__
 from uplam.classes import ClassTaxonomy
 from uplam.io.atomic import atomic_write
 from uplam.mapping.landmarks import LandmarkData
-from uplam.mapping.panoptic_map import (
+from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
+from uplam.mapping.quantization import (
     ALPHA_MAX,
     EVIDENCE_FRAC_BITS,
     LOG_ODDS_FRAC_BITS,
+    LOG_ODDS_MAX,
     MAX_CELL_COUNT,
-    RAW_FIELDS,
-    SOFTMAX_CLAMP,
-    PanopticMap,
-    RawCells,
 )
 
 MAP_FORMAT = "uplam-panoptic-map"
-MAP_FORMAT_VERSION = 1
+MAP_FORMAT_VERSION = 2
 HEADER_NAME = "header.json"
+OLD_VERSION_REASON = (
+    "format version 1 holds log-odds sums of float32 softmax probabilities, capped at 16.6 per "
+    "measurement (version 2 sums the log-odds computed from the logits); rebuild the map "
+    "from its drive with this uplam"
+)
 
 
 class MapFormatError(ValueError):
@@ -55,7 +58,7 @@ def quantization() -> dict[str, Any]:
         "evidence_frac_bits": EVIDENCE_FRAC_BITS,
         "alpha_max": ALPHA_MAX,
         "log_odds_frac_bits": LOG_ODDS_FRAC_BITS,
-        "softmax_clamp": SOFTMAX_CLAMP,
+        "log_odds_max": LOG_ODDS_MAX,
         "max_cell_count": MAX_CELL_COUNT,
     }
 
@@ -160,6 +163,8 @@ def read_header(path: str | Path) -> dict[str, Any]:
             f"{p}: format version {version} was written by a newer uplam; this uplam "
             f"({__version__}) reads versions up to {MAP_FORMAT_VERSION}"
         )
+    if version < MAP_FORMAT_VERSION:
+        raise MapFormatError(f"{p}: {OLD_VERSION_REASON}")
     return header
 
 

@@ -28,20 +28,10 @@ from uplam.classes import ClassTaxonomy
 from uplam.data.landmarks import LandmarkTable
 from uplam.geometry.grid import GridWindow
 from uplam.mapping.landmarks import LandmarkData, consolidate_landmarks, merge_landmarks
+from uplam.mapping.quantization import EVIDENCE_FRAC_BITS, LOG_ODDS_FRAC_BITS
 
 Method = Literal["evidential", "log-odds-softmax", "latest"]
 METHODS: tuple[str, ...] = ("evidential", "log-odds-softmax", "latest")
-
-EVIDENCE_FRAC_BITS: int = int(_core.EVIDENCE_FRAC_BITS)
-"""Fractional bits of the evidence sums (one unit of alpha = 2^20 quanta)."""
-LOG_ODDS_FRAC_BITS: int = int(_core.LOG_ODDS_FRAC_BITS)
-"""Fractional bits of the log-odds sums (one unit = 2^32 quanta)."""
-ALPHA_MAX: float = float(_core.ALPHA_MAX)
-"""alpha above this (2^20) is clamped before it is added."""
-SOFTMAX_CLAMP: float = float(_core.SOFTMAX_CLAMP)
-"""q is clamped to [2^-24, 1 - 2^-24] before log(q / (1 - q))."""
-MAX_CELL_COUNT: int = int(_core.MAX_CELL_COUNT)
-"""Measurements a cell accepts (2^24 - 1); further ones are counted as saturated."""
 
 
 def check_method(method: str) -> str:

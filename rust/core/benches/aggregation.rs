@@ -24,11 +24,11 @@ impl SplitMix {
 struct Scan {
     points: Vec<f32>,
     alpha: Vec<f32>,
-    softmax: Vec<f32>,
+    log_odds: Vec<f32>,
 }
 
 /// One scan in the order a spinning LiDAR delivers it: 64 rings (ranges 2.5..40 m), each
-/// ring by azimuth; alpha and softmax random.
+/// ring by azimuth; alpha random, log-odds those of q = alpha / S.
 fn scan(n: usize, k: usize, seed: u64) -> Scan {
     let mut rng = SplitMix(seed);
     let rings = 64;
@@ -36,7 +36,7 @@ fn scan(n: usize, k: usize, seed: u64) -> Scan {
     let mut s = Scan {
         points: Vec::with_capacity(3 * n),
         alpha: Vec::with_capacity(k * n),
-        softmax: Vec::with_capacity(k * n),
+        log_odds: Vec::with_capacity(k * n),
     };
     for ring in 0..rings {
         for j in 0..per_ring {
@@ -48,7 +48,8 @@ fn scan(n: usize, k: usize, seed: u64) -> Scan {
                 .map(|_| (1.0 + 8.0 * rng.next_f64()) as f32)
                 .collect();
             let total: f32 = alpha.iter().sum();
-            s.softmax.extend(alpha.iter().map(|x| x / total));
+            s.log_odds
+                .extend(alpha.iter().map(|x| (x / total / (1.0 - x / total)).ln()));
             s.alpha.extend(alpha);
         }
     }
@@ -69,7 +70,7 @@ fn input<'a>(s: &'a Scan, step: usize) -> FrameInput<'a> {
         points: &s.points,
         pose_world_lidar: pose(step),
         alpha: &s.alpha,
-        softmax: &s.softmax,
+        log_odds: &s.log_odds,
         instances: None,
         timestamp: step as f64 * 0.1,
     }

@@ -158,12 +158,13 @@ impl PyPanopticGrid {
         self.clone()
     }
 
-    /// integrate(points, pose_world_lidar, alpha, softmax, instances, timestamp) -> dict
+    /// integrate(points, pose_world_lidar, alpha, log_odds, instances, timestamp) -> dict
     ///
-    /// points (N, 3) float32 LiDAR frame; pose_world_lidar (4, 4) float64; alpha, softmax
-    /// (N, K) float32; instances (N,) int32 landmark ids or None; timestamp seconds.
+    /// points (N, 3) float32 LiDAR frame; pose_world_lidar (4, 4) float64; alpha (N, K)
+    /// float32; log_odds (N, K) float32 log(q / (1 - q)) of the softmax probabilities;
+    /// instances (N,) int32 landmark ids or None; timestamp seconds.
     /// Returns counts: integrated, invalid, saturated, new_cells.
-    #[pyo3(signature = (points, pose_world_lidar, alpha, softmax, instances, timestamp))]
+    #[pyo3(signature = (points, pose_world_lidar, alpha, log_odds, instances, timestamp))]
     #[allow(clippy::too_many_arguments)]
     fn integrate<'py>(
         &mut self,
@@ -171,7 +172,7 @@ impl PyPanopticGrid {
         points: &Bound<'py, PyAny>,
         pose_world_lidar: &Bound<'py, PyAny>,
         alpha: &Bound<'py, PyAny>,
-        softmax: &Bound<'py, PyAny>,
+        log_odds: &Bound<'py, PyAny>,
         instances: Option<&Bound<'py, PyAny>>,
         timestamp: f64,
     ) -> PyResult<Bound<'py, PyDict>> {
@@ -180,7 +181,7 @@ impl PyPanopticGrid {
         let n = pts.shape()[0];
         let ktext = format!("({n}, {k})");
         let a = validate::array::<f32>(alpha, "alpha", &[Some(n), Some(k)], &ktext)?;
-        let q = validate::array::<f32>(softmax, "softmax", &[Some(n), Some(k)], &ktext)?;
+        let lo = validate::array::<f32>(log_odds, "log_odds", &[Some(n), Some(k)], &ktext)?;
         let inst = match instances {
             Some(obj) if !obj.is_none() => Some(validate::array::<i32>(
                 obj,
@@ -195,7 +196,7 @@ impl PyPanopticGrid {
             points: pts.as_slice()?,
             pose_world_lidar: pose,
             alpha: a.as_slice()?,
-            softmax: q.as_slice()?,
+            log_odds: lo.as_slice()?,
             instances: match &inst {
                 Some(i) => Some(i.as_slice()?),
                 None => None,
@@ -403,7 +404,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
         uplam_core::grid::quantize::LOG_ODDS_FRAC_BITS,
     )?;
     m.add("ALPHA_MAX", uplam_core::grid::quantize::ALPHA_MAX)?;
-    m.add("SOFTMAX_CLAMP", uplam_core::grid::quantize::Q_MIN)?;
+    m.add("LOG_ODDS_MAX", uplam_core::grid::quantize::LOG_ODDS_MAX)?;
     m.add("MAX_CELL_COUNT", uplam_core::grid::quantize::MAX_CELL_COUNT)?;
     Ok(())
 }

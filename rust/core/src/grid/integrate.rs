@@ -120,15 +120,13 @@ struct Locator {
 impl Locator {
     /// (tx, ty, local) of a point, or None for non-finite / out-of-range values.
     #[inline(always)]
-    fn cell(&self, p: &[f32], alpha: &[f32], softmax: &[f32]) -> Option<(i64, i64, u32)> {
+    fn cell(&self, p: &[f32], alpha: &[f32], log_odds: &[f32]) -> Option<(i64, i64, u32)> {
         // non-short-circuit tests: one branch per point instead of one per value
         let ok = p.iter().fold(true, |acc, v| acc & v.is_finite())
             & alpha
                 .iter()
                 .fold(true, |acc, &v| acc & (1.0..=f32::MAX).contains(&v))
-            & softmax
-                .iter()
-                .fold(true, |acc, &v| acc & (0.0..=1.0).contains(&v));
+            & log_odds.iter().fold(true, |acc, v| acc & v.is_finite());
         if !ok {
             return None;
         }
@@ -157,13 +155,13 @@ impl Locator {
         let end = first + out.len();
         let points = input.points[3 * first..3 * end].chunks_exact(3);
         let alpha = input.alpha[k * first..k * end].chunks_exact(k);
-        let softmax = input.softmax[k * first..k * end].chunks_exact(k);
+        let log_odds = input.log_odds[k * first..k * end].chunks_exact(k);
         let mut invalid = 0u64;
         let mut open = false;
         for (j, ((o, p), (a, q))) in out
             .iter_mut()
             .zip(points)
-            .zip(alpha.zip(softmax))
+            .zip(alpha.zip(log_odds))
             .enumerate()
         {
             let Some((tx, ty, local)) = self.cell(p, a, q) else {
@@ -323,7 +321,7 @@ struct Batch {
     slots: [u32; BATCH],
     len: usize,
     alpha: Vec<f32>,
-    softmax: Vec<f32>,
+    log_odds_in: Vec<f32>,
     clamped: Vec<f32>,
     evidence: Vec<u64>,
     log_odds: Vec<i64>,
@@ -336,7 +334,7 @@ impl Batch {
             slots: [0; BATCH],
             len: 0,
             alpha: vec![0.0; BATCH * k],
-            softmax: vec![0.0; BATCH * k],
+            log_odds_in: vec![0.0; BATCH * k],
             clamped: vec![0.0; BATCH * k],
             evidence: vec![0; BATCH * k],
             log_odds: vec![0; BATCH * k],
@@ -385,19 +383,19 @@ fn resolve<S: RecordShape>(
 #[inline(always)]
 fn contributions(batch: &mut Batch, k: usize, frame: &Frame<'_, '_>) {
     let rows = batch.len * k;
-    let (input_alpha, input_softmax) = (frame.input.alpha, frame.input.softmax);
+    let (input_alpha, input_log_odds) = (frame.input.alpha, frame.input.log_odds);
     for ((a, q), &i) in batch.alpha[..rows]
         .chunks_exact_mut(k)
-        .zip(batch.softmax[..rows].chunks_exact_mut(k))
+        .zip(batch.log_odds_in[..rows].chunks_exact_mut(k))
         .zip(&batch.idx[..batch.len])
     {
         let i = i as usize;
         a.copy_from_slice(&input_alpha[k * i..k * (i + 1)]);
-        q.copy_from_slice(&input_softmax[k * i..k * (i + 1)]);
+        q.copy_from_slice(&input_log_odds[k * i..k * (i + 1)]);
     }
     quantize_batch(
         &batch.alpha[..rows],
-        &batch.softmax[..rows],
+        &batch.log_odds_in[..rows],
         &mut batch.clamped[..rows],
         &mut batch.evidence[..rows],
         &mut batch.log_odds[..rows],
@@ -556,12 +554,12 @@ mod tests {
         }
         points[3 * 150] = f32::NAN;
         let alpha = vec![2.0f32; n];
-        let softmax = vec![1.0f32; n];
+        let log_odds = vec![1.0f32; n];
         let input = FrameInput {
             points: &points,
             pose_world_lidar: nalgebra::IsometryMatrix3::identity(),
             alpha: &alpha,
-            softmax: &softmax,
+            log_odds: &log_odds,
             instances: None,
             timestamp: 0.0,
         };

@@ -12,8 +12,8 @@
 //! [`super::quantize`]), count, latest measurement, landmark id.
 //!
 //! A frame is applied all or nothing with respect to errors: bad arguments are reported before
-//! any cell changes. Bad values inside the arrays (non-finite coordinates, alpha < 1, softmax
-//! outside [0, 1]) only skip their point, which is counted as invalid.
+//! any cell changes. Bad values inside the arrays (non-finite coordinates, alpha < 1,
+//! non-finite log-odds) only skip their point, which is counted as invalid.
 
 use nalgebra::IsometryMatrix3;
 use rayon::prelude::*;
@@ -21,7 +21,9 @@ use rayon::prelude::*;
 use super::aggregate::{cell_output, Aggregator};
 use super::hash::FxHashMap;
 use super::integrate::{integrate_tile, locate, Frame, TileScratch, INVALID};
-use super::quantize::{log_odds, quantize_evidence, quantize_log_odds, ALPHA_MAX, MAX_CELL_COUNT};
+use super::quantize::{
+    quantize_evidence, quantize_log_odds, ALPHA_MAX, LOG_ODDS_MAX, MAX_CELL_COUNT,
+};
 use super::record::{replaces, Layout, RecordShape};
 use super::tile::Tile;
 use crate::error::{CoreError, Result};
@@ -78,8 +80,9 @@ pub struct FrameInput<'a> {
     pub pose_world_lidar: IsometryMatrix3<f64>,
     /// (N, K) float32 Dirichlet parameters (>= 1), flat row-major.
     pub alpha: &'a [f32],
-    /// (N, K) float32 softmax probabilities for the log-odds aggregator, flat row-major.
-    pub softmax: &'a [f32],
+    /// (N, K) float32 log-odds `log(q / (1 - q))` of the softmax probabilities q, for the
+    /// log-odds aggregator, flat row-major (clamped to `LOG_ODDS_MAX` in magnitude).
+    pub log_odds: &'a [f32],
     /// (N,) landmark id per point (0 = none), or None.
     pub instances: Option<&'a [i32]>,
     /// Seconds; the "latest" aggregator keeps the measurement with the largest timestamp.
@@ -260,7 +263,7 @@ impl PanopticGrid {
                 format!("N = {n}"),
             ));
         }
-        for (name, arr) in [("alpha", input.alpha), ("softmax", input.softmax)] {
+        for (name, arr) in [("alpha", input.alpha), ("log_odds", input.log_odds)] {
             if arr.len() != n * k {
                 return Err(CoreError::shape(
                     name,
@@ -773,7 +776,7 @@ impl PanopticGrid {
                 ));
             }
         }
-        let max_lo = quantize_log_odds(log_odds(1.0)).unsigned_abs();
+        let max_lo = quantize_log_odds(LOG_ODDS_MAX).unsigned_abs();
         let unit = quantize_evidence(1.0);
         let max_ev = quantize_evidence(ALPHA_MAX);
         for i in 0..m {

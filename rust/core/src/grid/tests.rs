@@ -2,7 +2,7 @@
 //! invalid points counted, empty frames change nothing) with proptest.
 
 use super::quantize::{
-    log_odds, quantize_evidence, quantize_log_odds, EVIDENCE_SCALE, MAX_CELL_COUNT,
+    quantize_evidence, quantize_log_odds, EVIDENCE_SCALE, LOG_ODDS_MAX, MAX_CELL_COUNT,
 };
 use super::*;
 use nalgebra::{IsometryMatrix3, Rotation3, Translation3, Vector3};
@@ -16,7 +16,7 @@ fn params(k: usize) -> GridParams {
 struct Frame {
     points: Vec<f32>,
     alpha: Vec<f32>,
-    softmax: Vec<f32>,
+    log_odds: Vec<f32>,
     instances: Vec<i32>,
     timestamp: f64,
     pose: IsometryMatrix3<f64>,
@@ -28,23 +28,30 @@ impl Frame {
             points: &self.points,
             pose_world_lidar: self.pose,
             alpha: &self.alpha,
-            softmax: &self.softmax,
+            log_odds: &self.log_odds,
             instances: Some(&self.instances),
             timestamp: self.timestamp,
         }
     }
 }
 
-fn softmax_of(alpha: &[f32]) -> Vec<f32> {
-    let total: f32 = alpha.iter().sum();
-    alpha.iter().map(|a| a / total).collect()
+/// log(q / (1 - q)) of q = alpha / S (a stand-in for a network's softmax), clamped finite.
+fn log_odds_of(alpha: &[f32]) -> Vec<f32> {
+    let total: f64 = alpha.iter().map(|&a| f64::from(a)).sum();
+    alpha
+        .iter()
+        .map(|&a| {
+            let q = f64::from(a) / total;
+            ((q / (1.0 - q)).ln() as f32).clamp(-LOG_ODDS_MAX, LOG_ODDS_MAX)
+        })
+        .collect()
 }
 
 fn one_point_frame(xyz: [f32; 3], alpha: &[f32], t: f64) -> Frame {
     Frame {
         points: xyz.to_vec(),
         alpha: alpha.to_vec(),
-        softmax: softmax_of(alpha),
+        log_odds: log_odds_of(alpha),
         instances: vec![0],
         timestamp: t,
         pose: IsometryMatrix3::identity(),
@@ -106,7 +113,7 @@ fn invalid_points_are_counted_not_integrated() {
             2.0,
         ],
         alpha: vec![1.0, 1.0, 1.0, 1.0, 0.5, 1.0, 2.0, 1.0],
-        softmax: vec![0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.7, 0.3],
+        log_odds: vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.85, -0.85],
         instances: vec![0; 4],
         timestamp: 0.0,
         pose: IsometryMatrix3::identity(),
@@ -159,12 +166,12 @@ fn latest_prefers_later_then_more_confident() {
 fn log_odds_sums_match_the_formula() {
     let mut g = PanopticGrid::new(params(2));
     let mut f = one_point_frame([0.0; 3], &[1.0, 1.0], 0.0);
-    f.softmax = vec![0.8, 0.2];
+    f.log_odds = vec![4.0f32.ln(), 0.25f32.ln()];
     g.integrate(&f.input()).unwrap();
-    f.softmax = vec![0.6, 0.4];
+    f.log_odds = vec![1.5f32.ln(), (0.4f32 / 0.6).ln()];
     g.integrate(&f.input()).unwrap();
     let raw = g.raw();
-    let l0 = quantize_log_odds(log_odds(0.8)) + quantize_log_odds(log_odds(0.6));
+    let l0 = quantize_log_odds(4.0f32.ln()) + quantize_log_odds(1.5f32.ln());
     assert_eq!(raw.log_odds[0], l0);
     let sp = g.sparse(Aggregator::LogOddsSoftmax, true);
     let s0 = (4.0f64).ln() + (1.5f64).ln();
@@ -185,7 +192,7 @@ fn dense_window_matches_sparse_cells_across_tiles() {
         alpha.extend_from_slice(&[1.0 + (i % 3) as f32, 1.5, 1.0 + (i % 5) as f32]);
     }
     let f = Frame {
-        softmax: alpha.chunks(3).flat_map(softmax_of).collect(),
+        log_odds: alpha.chunks(3).flat_map(log_odds_of).collect(),
         instances: (0..40)
             .map(|i| if i % 9 == 0 { i / 9 + 1 } else { 0 })
             .collect(),
@@ -306,7 +313,7 @@ fn memory_follows_observed_cells() {
     let f = Frame {
         points: pts,
         alpha: vec![2.0; 4 * n],
-        softmax: vec![0.25; 4 * n],
+        log_odds: vec![-1.1; 4 * n],
         instances: vec![0; n],
         timestamp: 0.0,
         pose: IsometryMatrix3::identity(),
@@ -333,7 +340,7 @@ fn arb_frames() -> impl Strategy<Value = Vec<Frame>> {
                 let mut f = Frame {
                     points: vec![],
                     alpha: vec![],
-                    softmax: vec![],
+                    log_odds: vec![],
                     instances: vec![],
                     timestamp: f64::from(t) * 0.5,
                     pose: IsometryMatrix3::from_parts(
@@ -343,7 +350,7 @@ fn arb_frames() -> impl Strategy<Value = Vec<Frame>> {
                 };
                 for (x, y, a, inst) in pts {
                     f.points.extend_from_slice(&[x, y, 0.5]);
-                    f.softmax.extend(softmax_of(&a));
+                    f.log_odds.extend(log_odds_of(&a));
                     f.alpha.extend(a);
                     f.instances.push(inst);
                 }
@@ -395,7 +402,7 @@ proptest! {
             let mut g = Frame {
                 points: f.points.clone(),
                 alpha: f.alpha.clone(),
-                softmax: f.softmax.clone(),
+                log_odds: f.log_odds.clone(),
                 instances: f.instances.clone(),
                 timestamp: f.timestamp,
                 pose: f.pose,
@@ -406,7 +413,7 @@ proptest! {
                 let bad = if j % 2 == 0 { f32::NAN } else { f32::NEG_INFINITY };
                 g.points.splice(3 * j..3 * j, [bad, 0.0, 0.0]);
                 g.alpha.splice(3 * j..3 * j, [1.0, 1.0, 1.0]);
-                g.softmax.splice(3 * j..3 * j, [0.2, 0.3, 0.5]);
+                g.log_odds.splice(3 * j..3 * j, [-1.4, -0.8, 0.0]);
                 g.instances.insert(j, 1);
                 expected_invalid += 1;
             }
@@ -430,7 +437,7 @@ proptest! {
             points: &[],
             pose_world_lidar: IsometryMatrix3::identity(),
             alpha: &[],
-            softmax: &[],
+            log_odds: &[],
             instances: None,
             timestamp: t,
         };
@@ -483,7 +490,7 @@ fn scan_frame(n: usize, k: usize, seed: u64, timestamp: f64, yaw: f64) -> Frame 
     let mut f = Frame {
         points: Vec::with_capacity(3 * n),
         alpha: Vec::with_capacity(k * n),
-        softmax: Vec::with_capacity(k * n),
+        log_odds: Vec::with_capacity(k * n),
         instances: Vec::with_capacity(n),
         timestamp,
         pose: IsometryMatrix3::from_parts(
@@ -498,7 +505,7 @@ fn scan_frame(n: usize, k: usize, seed: u64, timestamp: f64, yaw: f64) -> Frame 
         f.points
             .extend_from_slice(&[(r * az.cos()) as f32, (r * az.sin()) as f32, -1.5]);
         let alpha: Vec<f32> = (0..k).map(|_| (1.0 + 20.0 * rng.unit()) as f32).collect();
-        f.softmax.extend(softmax_of(&alpha));
+        f.log_odds.extend(log_odds_of(&alpha));
         f.alpha.extend(alpha);
         f.instances.push(if rng.unit() < 0.05 {
             1 + (i % 7) as i32
@@ -512,7 +519,7 @@ fn scan_frame(n: usize, k: usize, seed: u64, timestamp: f64, yaw: f64) -> Frame 
                 0 => f.points[3 * i] = f32::NAN,
                 1 => f.points[3 * i + 1] = f32::INFINITY,
                 2 => f.alpha[k * i + k - 1] = 0.5,
-                _ => f.softmax[k * i] = 1.5,
+                _ => f.log_odds[k * i] = f32::NAN,
             }
         }
     }
@@ -537,10 +544,10 @@ fn reference_raw(frames: &[Frame], res: f64, k: usize) -> RawCells {
         for i in 0..f.points.len() / 3 {
             let p = &f.points[3 * i..3 * i + 3];
             let a = &f.alpha[k * i..k * (i + 1)];
-            let q = &f.softmax[k * i..k * (i + 1)];
+            let q = &f.log_odds[k * i..k * (i + 1)];
             if !p.iter().all(|v| v.is_finite())
                 || !a.iter().all(|v| v.is_finite() && *v >= 1.0)
-                || !q.iter().all(|v| (0.0..=1.0).contains(v))
+                || !q.iter().all(|v| v.is_finite())
             {
                 continue;
             }
@@ -559,7 +566,7 @@ fn reference_raw(frames: &[Frame], res: f64, k: usize) -> RawCells {
                 .collect();
             for j in 0..k {
                 c.ev[j] += quantize_evidence(clamped[j]);
-                c.lo[j] += quantize_log_odds(log_odds(q[j]));
+                c.lo[j] += quantize_log_odds(q[j]);
             }
             let s_new: f64 = clamped.iter().map(|&v| f64::from(v)).sum();
             let s_old: f64 = c.latest_alpha.iter().map(|&v| f64::from(v)).sum();
