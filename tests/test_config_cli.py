@@ -80,6 +80,9 @@ def test_cli_version_and_config_dump(tmp_path):
     assert UplamConfig.from_yaml(out) == UplamConfig()
     bad = runner.invoke(app, ["config", "dump", "--set", "mapping.x=1"])
     assert bad.exit_code == 2
+    folder = runner.invoke(app, ["config", "dump", "--out", str(tmp_path)])
+    assert folder.exit_code == 2 and "is a folder, expected a file path" in folder.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg.yaml"]  # no temporary left
 
 
 def test_console_script_runs():

@@ -145,3 +145,12 @@ def test_kld_sample_size_follows_the_spread():
     assert capped == 700
     with pytest.raises(ValueError, match="min_particles"):
         _core.kld_sample_size(tight, w, 0.5, 0.17, 0.05, 3.0, 50, 10, 0)
+
+
+def test_absurd_draw_counts_are_refused_not_allocated():
+    from uplam import _core
+
+    with pytest.raises(ValueError, match="at most 2147483648"):
+        _core.resample(np.ones(3), 2**62, "systematic", 0)
+    with pytest.raises(ValueError, match="at most 2147483648"):
+        _core.pcg64_uniform(0, 2**62)

@@ -252,3 +252,85 @@ def test_map_command_without_perception_fails_before_computing_poses(drive, tmp_
     result = CliRunner().invoke(app, ["map", str(drive), "--out", str(out), "--poses", "slow"])
     assert result.exit_code != 0 and "no precomputed perception" in result.output
     assert not called and not out.exists()
+
+
+def _perfect_ground_truth(drive, tmp_path, monkeypatch):
+    """Make the tiny drive's ground truth its own evidential map (0.1 m cells)."""
+    from mapping_helpers import TinyDriveLoader
+    from uplam.data.ground_truth import GroundTruthMap
+
+    first = CliRunner().invoke(app, ["map", str(drive), "--out", str(tmp_path / "gt")])
+    assert first.exit_code == 0, first.output
+    layers = PanopticMap.load(tmp_path / "gt" / "map.npz").layers("evidential")
+    gt = GroundTruthMap(window=layers.window, classes=layers.classes, instances=layers.instances)
+    monkeypatch.setattr(TinyDriveLoader, "gt_map", gt, raising=False)
+
+
+def test_map_command_skips_scores_of_another_resolution_and_removes_stale_ones(
+    drive, tmp_path, monkeypatch
+):
+    _perfect_ground_truth(drive, tmp_path, monkeypatch)
+    out = tmp_path / "run"
+    scored = CliRunner().invoke(app, ["map", str(drive), "--out", str(out), "--no-progress"])
+    assert scored.exit_code == 0 and (out / "metrics.json").exists(), scored.output
+    # the same folder, 0.2 m cells: the 0.1 m ground truth cannot score it cell by cell
+    args = ["map", str(drive), "--out", str(out), "--set", "mapping.resolution_m=0.2"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "0.2 m differ from the ground truth's 0.1 m" in result.output
+    assert not (out / "metrics.json").exists()  # the earlier run's scores are gone
+    assert "metrics" not in json.loads((out / "summary.json").read_text())["files"]
+
+
+def test_map_command_corrupt_ground_truth_fails_before_mapping(drive, tmp_path, monkeypatch):
+    from mapping_helpers import TinyDriveLoader
+
+    def broken(self):
+        raise ValueError(f"{self.path}/ground_truth/map.npz: not a readable .npz archive")
+
+    monkeypatch.setattr(TinyDriveLoader, "gt_map", property(broken), raising=False)
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["map", str(drive), "--out", str(out)])
+    assert result.exit_code == 2
+    assert "not a readable .npz archive" in result.output and "Traceback" not in result.output
+    assert not out.exists()
+
+
+def test_map_command_of_a_drive_without_points_writes_an_empty_map(drive, tmp_path, monkeypatch):
+    from mapping_helpers import TinyDriveLoader
+
+    original = TinyDriveLoader.__getitem__
+
+    def no_points(self, index):
+        frame = original(self, index)
+        return type(frame)(
+            frame.index,
+            frame.timestamp,
+            frame.points[:0],
+            frame.calibration,
+            perception=frame.perception,
+        )
+
+    monkeypatch.setattr(TinyDriveLoader, "__getitem__", no_points)
+    out = tmp_path / "run"
+    (out).mkdir()
+    (out / "panoptic.png").write_bytes(b"an earlier run's image")
+    result = CliRunner().invoke(app, ["map", str(drive), "--out", str(out), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "no observed cells; skipped the PNG" in result.output
+    assert PanopticMap.load(out / "map.npz").num_cells == 0
+    assert not (out / "panoptic.png").exists()
+    assert json.loads((out / "summary.json").read_text())["observed_cells"] == 0
+
+
+@pytest.mark.parametrize("command", ["map", "localize", "demo"])
+def test_an_output_path_that_is_a_file_is_a_clear_error(drive, tmp_path, command):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    extra = {"map": [str(drive)], "localize": [str(drive), "--map", "ground-truth"], "demo": []}
+    for out, reason in [(afile, "exists and is not a folder"), (afile / "sub", "cannot create")]:
+        result = CliRunner().invoke(app, [command, *extra[command], "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert f"--out: {out}: {reason}" in result.output
+        assert "Traceback" not in result.output
+    assert afile.read_text() == "not a folder"

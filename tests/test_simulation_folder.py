@@ -109,6 +109,23 @@ def test_truncated_scan_is_a_clear_error(written, tmp_path):
         ds[1]
 
 
+def test_lidar_dtype_is_honoured_or_refused(written, tmp_path):
+    copy = fresh_copy(written, tmp_path)
+    before = FolderDataset(copy)[1].points
+    meta = json.loads((copy / "meta.json").read_text())
+    for scan in (copy / "lidar").glob("*.bin"):
+        scan.write_bytes(np.frombuffer(scan.read_bytes(), np.float32).astype(np.float64).tobytes())
+    (copy / "meta.json").write_text(
+        json.dumps({**meta, "lidar": {**meta["lidar"], "dtype": "float64"}})
+    )
+    np.testing.assert_array_equal(FolderDataset(copy)[1].points, before)
+    (copy / "meta.json").write_text(
+        json.dumps({**meta, "lidar": {**meta["lidar"], "dtype": "int16"}})
+    )
+    with pytest.raises(DriveFormatError, match="lidar dtype 'int16' is not supported"):
+        FolderDataset(copy)
+
+
 def test_missing_scan_is_reported_on_open(written, tmp_path):
     copy = fresh_copy(written, tmp_path)
     (copy / "lidar" / "000002.bin").unlink()

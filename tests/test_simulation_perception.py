@@ -238,6 +238,16 @@ def test_gaussian_blur_matches_scipy():
     np.testing.assert_allclose(ours, ref, atol=1e-5)
 
 
+def test_absurd_blur_is_refused_not_allocated():
+    from uplam import _core
+    from uplam.config import UplamConfig
+
+    with pytest.raises(ValueError, match="sigma"):
+        _core.gaussian_blur(np.zeros((4, 4, 1), np.float32), 1e12)
+    with pytest.raises(ValueError, match="blur_sigma_px"):
+        UplamConfig().with_overrides(["simulation.perception.blur_sigma_px=1e12"])
+
+
 def test_kernels_accept_empty_images():
     from uplam import _core
 

@@ -30,5 +30,9 @@ def dump(
     if out is None:
         typer.echo(cfg.to_yaml(), nl=False)
     else:
-        cfg.save_yaml(out)
+        try:
+            cfg.save_yaml(out)
+        except OSError as exc:
+            typer.echo(f"error: --out: {exc}", err=True)
+            raise typer.Exit(code=2) from None
         typer.echo(f"wrote {out}")

@@ -41,7 +41,7 @@ def demo(
     with all three aggregators, evaluates it, runs the localization ablations over seeds, and
     writes report.md, metrics.json, details.json, figures and the resolved config."""
     from uplam.demo import demo_config, print_tables, run_demo, write_outputs
-    from uplam.io.results import create_run_dir
+    from uplam.io.results import OutputFolderError, create_run_dir, prepare_output_dir
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -49,7 +49,13 @@ def demo(
     except (ConfigError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
-    run_dir = Path(out) if out is not None else create_run_dir(cfg.run.results_dir)
+    try:
+        run_dir = prepare_output_dir(out) if out is not None else None
+    except OutputFolderError as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    if run_dir is None:
+        run_dir = create_run_dir(cfg.run.results_dir)
     start = time.perf_counter()
     result = run_demo(cfg, progress=progress)
     result.timings["total_s"] = round(time.perf_counter() - start, 3)

@@ -84,7 +84,7 @@ def localize(
     metrics.json and an error plot."""
     from uplam.data.registry import DataloaderRegistry
     from uplam.io.atomic import atomic_write_text
-    from uplam.io.results import create_run_dir
+    from uplam.io.results import OutputFolderError, create_run_dir, prepare_output_dir
     from uplam.localization import Localizer, aggregate_over_seeds
     from uplam.localization.ablations import ablation_config
     from uplam.localization.plots import plot_errors
@@ -105,6 +105,12 @@ def localize(
     except (ConfigError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    if out is not None:
+        try:
+            prepare_output_dir(out)  # before the runs, so that a bad --out costs nothing
+        except OutputFolderError as exc:
+            typer.echo(f"error: --out: {exc}", err=True)
+            raise typer.Exit(code=2) from None
 
     try:
         ds = DataloaderRegistry.default().open(dataset, dataloader)
@@ -139,7 +145,6 @@ def localize(
         raise typer.Exit(code=1) from None
 
     run_dir = Path(out) if out is not None else create_run_dir(cfg.run.results_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     cfg.save_yaml(run_dir / "config.yaml")
     per_seed = {}
     for run in runs:

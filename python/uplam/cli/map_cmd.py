@@ -38,6 +38,23 @@ def _evaluate_against_ground_truth(
     return scores
 
 
+def _why_not_scored(panoptic_map: Any, ground_truth: Any) -> str | None:
+    """Why the map is not scored against the drive's ground truth (None: it is, or there is
+    no ground truth to score against)."""
+    if ground_truth is None:
+        return None
+    gt_res = ground_truth.window.resolution
+    if abs(panoptic_map.resolution - gt_res) > 1e-9 * gt_res:
+        return (
+            f"the map's cells of {panoptic_map.resolution:g} m differ from the ground truth's "
+            f"{gt_res:g} m (the protocol compares cell by cell)"
+        )
+    window = panoptic_map.window()
+    if window.nx * window.ny > IMAGE_MAX_CELLS:
+        return f"the map window is {window.nx} x {window.ny} cells, more than {IMAGE_MAX_CELLS}"
+    return None
+
+
 def _print_scores_table(scores: dict[str, dict[str, Any]], cfg: Any) -> None:
     """The mapping metrics as a rich table on stdout: IoU per class, mIoU, uECE, PQ."""
     from rich.console import Console
@@ -100,13 +117,34 @@ def _frames_csv(reports: list[Any]) -> str:
     return buf.getvalue()
 
 
+IMAGE_NAMES = ("panoptic.png", "uncertainty.png", "map_server.png", "map_server.yaml")
+
+
+def _remove_stale(run_dir: Path, names: tuple[str, ...]) -> None:
+    """Remove outputs of an earlier run in the same folder that this run does not rewrite, so
+    that no file of the folder describes another map."""
+    for name in names:
+        (run_dir / name).unlink(missing_ok=True)
+
+
 def _write_map_images(panoptic_map: Any, run_dir: Path, method: str) -> dict[str, Path]:
     """``panoptic.png``, ``uncertainty.png`` and the ROS map_server pair of ``method``; none (an
-    empty dict) when the map window exceeds ``IMAGE_MAX_CELLS``."""
+    empty dict, and a warning) when the map has no cells or its window exceeds
+    ``IMAGE_MAX_CELLS``."""
     from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
 
     window = panoptic_map.window()
-    if window.nx * window.ny > IMAGE_MAX_CELLS:
+    skipped = None
+    if panoptic_map.num_cells == 0:
+        skipped = "the map has no observed cells"
+    elif window.nx * window.ny > IMAGE_MAX_CELLS:
+        skipped = (
+            f"the map window is {window.nx} x {window.ny} cells, more than {IMAGE_MAX_CELLS} "
+            "(export sub-windows with uplam.mapping.export)"
+        )
+    if skipped is not None:
+        _remove_stale(run_dir, IMAGE_NAMES)
+        typer.echo(f"warning: {skipped}; skipped the PNG and map_server exports", err=True)
         return {}
     files = {
         "panoptic_png": save_png(run_dir / "panoptic.png", panoptic_image(panoptic_map, method)),
@@ -214,7 +252,7 @@ def map_command(
     from uplam.data.dataset import gt_map, gt_poses
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
-    from uplam.io import atomic_write_text, create_run_dir
+    from uplam.io import OutputFolderError, atomic_write_text, create_run_dir, prepare_output_dir
     from uplam.mapping import MapBuilder
     from uplam.perception.providers import resolve_perception
 
@@ -227,8 +265,12 @@ def map_command(
     if len(datasets) > 1 or scheduler is not None or store is not None:
         from uplam.distributed.cli import fleet_map
 
-        fleet_dir = Path(out) if out is not None else create_run_dir(cfg.run.results_dir)
-        fleet_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            fleet_dir = (
+                prepare_output_dir(out) if out is not None else create_run_dir(cfg.run.results_dir)
+            )
+        except OutputFolderError as exc:
+            raise _fail(f"--out: {exc}") from None
         fleet_map(
             datasets,
             run_dir=fleet_dir,
@@ -255,11 +297,17 @@ def map_command(
         if perception == "precomputed" and start < len(ds):
             # fail before a long pose computation (e.g. KISS-ICP) if the drive has none
             provider(ds[start])
+        # a corrupt ground truth fails here, not after the map is built and written
+        gt = gt_map(ds)
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(str(exc).strip("'\"")) from None
 
-    run_dir = Path(out) if out is not None else create_run_dir(cfg.run.results_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir = prepare_output_dir(out) if out is not None else None
+    except OutputFolderError as exc:
+        raise _fail(f"--out: {exc}") from None
+    if run_dir is None:
+        run_dir = create_run_dir(cfg.run.results_dir)
     try:
         if kind == "dataset" and gt_poses(ds) is None:
             pose_table = None  # each frame's own pose, read while mapping
@@ -295,22 +343,18 @@ def map_command(
     chosen = cfg.mapping.method
     files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
     window = panoptic_map.window()
-    images = _write_map_images(panoptic_map, run_dir, chosen)
-    if not images:
-        typer.echo(
-            f"warning: the map window is {window.nx} x {window.ny} cells, more than "
-            f"{IMAGE_MAX_CELLS}; skipped the PNG and map_server exports (export sub-windows "
-            "with uplam.mapping.export)",
-            err=True,
-        )
-    files.update(images)
+    files.update(_write_map_images(panoptic_map, run_dir, chosen))
     files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
     scores = None
-    gt = gt_map(ds)
-    if gt is not None and window.nx * window.ny <= IMAGE_MAX_CELLS:
+    unscored = _why_not_scored(panoptic_map, gt)
+    if gt is not None and unscored is None:
         scores = _evaluate_against_ground_truth(panoptic_map, gt, cfg)
         files["metrics"] = run_dir / "metrics.json"
         atomic_write_text(files["metrics"], json.dumps({"mapping": scores}, indent=2) + "\n")
+    else:
+        _remove_stale(run_dir, ("metrics.json",))
+        if unscored is not None:
+            typer.echo(f"warning: {unscored}; skipped the scores (metrics.json)", err=True)
     summary = {
         "dataset": str(dataset),
         "method": chosen,

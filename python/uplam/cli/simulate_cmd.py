@@ -100,8 +100,8 @@ def simulate(
                 progress=lambda _: bar.update(1),
                 drive=drive,
             )
-    except FileExistsError as exc:
-        typer.echo(f"error: {exc}", err=True)
+    except (FileExistsError, NotADirectoryError, PermissionError) as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=2) from None
     cfg.save_yaml(Path(out) / "config.yaml")
     typer.echo(f"wrote {out} ({len(drive)} frames) in {time.perf_counter() - t0:.1f} s")

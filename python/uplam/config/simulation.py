@@ -193,7 +193,9 @@ class PerceptionSimConfig(ConfigModel):
     noise_correlation_px: float = Field(
         6.0, gt=0.0, description="spatial correlation length of n_c (the miscalibration: 2x)"
     )
-    blur_sigma_px: float = Field(1.2, ge=0.0, description="boundary blur of the scores s_c")
+    blur_sigma_px: float = Field(
+        1.2, ge=0.0, le=1000.0, description="boundary blur of the scores s_c, pixels"
+    )
     confusion_fraction: tuple[float, float, float] = Field(
         (0.06, 0.15, 0.3),
         description="share of sidewalk, bike path, parking bay area taken as drivable",

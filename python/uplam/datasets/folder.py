@@ -55,6 +55,8 @@ from uplam.io import atomic_write_bytes, atomic_write_text
 
 FORMAT_NAME = "uplam-drive"
 FORMAT_VERSION = 1
+# meta.json lidar.dtype -> the little-endian dtype of the .bin values (read as float32 points)
+LIDAR_DTYPES = {"float32": "<f4", "float64": "<f8"}
 FRAME_DIGITS = 6
 DEFAULT_LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 WRITER_THREADS = 2
@@ -478,8 +480,15 @@ class FolderDataset:
             self.num_frames = int(meta["num_frames"])
             self.calibration = Calibration.from_dict(meta["calibration"])
             self.lidar_columns = tuple(str(c) for c in meta["lidar"]["columns"])
-        except (KeyError, TypeError, ValueError) as exc:
+            lidar_dtype = meta["lidar"].get("dtype", "float32")
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise DriveFormatError(f"{meta_path}: missing or invalid field ({exc})") from exc
+        if lidar_dtype not in LIDAR_DTYPES:
+            raise DriveFormatError(
+                f"{meta_path}: lidar dtype {lidar_dtype!r} is not supported "
+                f"(expected one of {', '.join(LIDAR_DTYPES)})"
+            )
+        self.lidar_dtype = np.dtype(LIDAR_DTYPES[lidar_dtype])
         if self.num_frames < 0:
             raise DriveFormatError(f"{meta_path}: num_frames must be >= 0")
         if len(self.lidar_columns) < 3 or self.lidar_columns[:3] != ("x", "y", "z"):
@@ -542,13 +551,15 @@ class FolderDataset:
             raw = path.read_bytes()
         except FileNotFoundError:
             raise DriveFormatError(f"{path}: file is missing") from None
-        row = 4 * len(self.lidar_columns)
+        row = self.lidar_dtype.itemsize * len(self.lidar_columns)
         if len(raw) % row:
             raise DriveFormatError(
                 f"{path}: {len(raw)} bytes is not a whole number of {row}-byte points "
-                f"({len(self.lidar_columns)} float32 columns); the file is truncated or corrupt"
+                f"({len(self.lidar_columns)} {self.lidar_dtype.name} columns); the file is "
+                "truncated or corrupt"
             )
-        return np.frombuffer(raw, dtype=np.float32).reshape(-1, len(self.lidar_columns)).copy()
+        values = np.frombuffer(raw, dtype=self.lidar_dtype).reshape(-1, len(self.lidar_columns))
+        return values.astype(np.float32)
 
     def read_perception(self, index: int, camera: str) -> PerceptionImage | None:
         """The stored perception of ``camera`` at frame ``index``, or None if there is none."""

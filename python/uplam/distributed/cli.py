@@ -44,7 +44,7 @@ def fleet_map(
     progress: bool = True,
 ) -> None:
     """Build one map of ``datasets`` and write the run folder (see the module docstring)."""
-    from uplam.cli.map_cmd import _write_map_images, _write_tables
+    from uplam.cli.map_cmd import IMAGE_NAMES, _remove_stale, _write_map_images, _write_tables
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.distributed.build import build_map
@@ -112,6 +112,7 @@ def fleet_map(
         files["map"] = panoptic_map.save(run_dir / "map.npz")
         files.update(_write_map_images(panoptic_map, run_dir, cfg.mapping.method))
     else:
+        _remove_stale(run_dir, (*IMAGE_NAMES, "map.npz"))
         typer.echo(
             f"note: {num_cells} cells (> {NPZ_MAX_CELLS}): no map.npz or images; query the "
             "tile store window by window (uplam.distributed.TileStore)",

@@ -1,6 +1,13 @@
 """Atomic file writes and run folders."""
 
 from uplam.io.atomic import atomic_write, atomic_write_bytes, atomic_write_text
-from uplam.io.results import create_run_dir
+from uplam.io.results import OutputFolderError, create_run_dir, prepare_output_dir
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_text", "create_run_dir"]
+__all__ = [
+    "OutputFolderError",
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "create_run_dir",
+    "prepare_output_dir",
+]

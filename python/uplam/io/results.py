@@ -8,6 +8,24 @@ from datetime import datetime
 from pathlib import Path
 
 
+class OutputFolderError(ValueError):
+    """An output folder cannot be created or used (a file is in the way, no permission)."""
+
+
+def prepare_output_dir(path: str | Path) -> Path:
+    """Create the output folder ``path`` (and its parents) if needed; raises
+    :class:`OutputFolderError` naming it when a file is in the way or it cannot be created."""
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputFolderError(f"{folder}: exists and is not a folder") from None
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        raise OutputFolderError(f"{folder}: cannot create this folder ({reason})") from None
+    return folder
+
+
 def create_run_dir(root: str | Path = "results", now: datetime | None = None) -> Path:
     """Create ``root/<YYYY-MM-DD_HH-MM-SS>`` (suffixed ``_1``, ``_2`` on a clash) and point
     ``root/latest`` at it. Returns the new folder."""

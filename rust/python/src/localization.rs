@@ -209,10 +209,16 @@ fn kld_required_particles(k: usize, epsilon: f64, z: f64) -> PyResult<f64> {
 
 /// pcg64_uniform(seed, n) -> (n,) float64 uniforms in [0, 1) from the core's seeded PCG64.
 #[pyfunction]
-fn pcg64_uniform<'py>(py: Python<'py>, seed: u64, n: usize) -> Bound<'py, PyArray1<f64>> {
+fn pcg64_uniform<'py>(py: Python<'py>, seed: u64, n: usize) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    if n > loc::MAX_DRAWS {
+        return Err(InvalidParameterError::new_err(format!(
+            "n: at most {} values, got {n}",
+            loc::MAX_DRAWS
+        )));
+    }
     let mut rng = Pcg64::new(seed);
     let v: Vec<f64> = (0..n).map(|_| rng.next_f64()).collect();
-    PyArray1::from_vec(py, v)
+    Ok(PyArray1::from_vec(py, v))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -12,7 +12,7 @@ pub mod rng;
 pub mod scoring;
 
 pub use kld::{kld_required_particles, kld_sample_size, KldOptions};
-pub use resampling::{copy_counts, resample_indices, ResamplingMethod};
+pub use resampling::{copy_counts, resample_indices, ResamplingMethod, MAX_DRAWS};
 pub use rng::Pcg64;
 pub use scoring::{
     pack_labels, score_particles, ClassMetric, GlobalRaster, InstanceMean, LocalCells,

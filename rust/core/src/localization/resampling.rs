@@ -96,12 +96,22 @@ fn draw(cdf: &[f64], p: f64) -> usize {
 }
 
 /// Draw `n` parent indices (ascending) from `weights` with `method`.
+/// Most indices one resampling draws (2^31): far beyond any particle filter, and small enough
+/// that the output's allocation cannot overflow.
+pub const MAX_DRAWS: usize = 1 << 31;
+
 pub fn resample_indices(
     weights: &[f64],
     n: usize,
     method: ResamplingMethod,
     rng: &mut Pcg64,
 ) -> Result<Vec<usize>> {
+    if n > MAX_DRAWS {
+        return Err(CoreError::invalid(
+            "n",
+            format!("at most {MAX_DRAWS} particles per resampling, got {n}"),
+        ));
+    }
     let cdf = cumulative(weights)?;
     let mut out = Vec::with_capacity(n);
     if n == 0 {

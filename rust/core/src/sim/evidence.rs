@@ -37,6 +37,17 @@ pub fn gaussian_blur(
             format!("need finite sigma >= 0 and truncate > 0, got {sigma}, {truncate}"),
         ));
     }
+    // a kernel far wider than any image only costs memory (8 bytes per tap and pixel row)
+    const MAX_RADIUS: f64 = 65_536.0;
+    if truncate * sigma + 0.5 > MAX_RADIUS {
+        return Err(CoreError::invalid(
+            "sigma",
+            format!(
+                "kernel radius truncate * sigma = {} exceeds {MAX_RADIUS} pixels",
+                truncate * sigma
+            ),
+        ));
+    }
     if sigma == 0.0 || image.is_empty() {
         return Ok(image.to_vec());
     }
@@ -416,6 +427,9 @@ mod tests {
         let total: f32 = out.iter().sum();
         assert!((total - 1.0).abs() < 1e-5);
         assert!(gaussian_blur(&img, 5, 7, 2, 1.0, 3.0).is_err());
+        // a kernel wider than 65,536 pixels is refused, not allocated
+        assert!(gaussian_blur(&img, 6, 7, 2, 1e12, 4.0).is_err());
+        assert!(gaussian_blur(&img, 6, 7, 2, 1e4, 4.0).is_ok());
     }
 
     #[test]
