@@ -96,3 +96,25 @@ def test_wrapper_accepts_lists_and_non_contiguous():
 def test_empty_input():
     assert transform_points_se2(np.zeros((0, 2)), (1, 2, 3)).shape == (0, 2)
     assert cell_indices(np.zeros((0, 2)), 0.1).shape == (0, 2)
+
+
+def test_wrap_angle_never_returns_plus_pi():
+    from uplam.geometry.poses import wrap_angle
+
+    below = np.nextafter(-np.pi, -4.0)
+    assert -np.pi <= wrap_angle(below) < np.pi
+    values = wrap_angle(np.array([below, np.pi, -np.pi, 3 * np.pi, 0.5]))
+    assert np.all((values >= -np.pi) & (values < np.pi))
+    np.testing.assert_allclose(values[[1, 2, 3, 4]], [-np.pi, -np.pi, -np.pi, 0.5])
+
+
+def test_invert_se3_and_grid_window_check_their_arguments():
+    from uplam.geometry import GridWindow
+    from uplam.geometry.poses import invert_se3
+
+    with pytest.raises(ValueError, match=r"pose: expected shape \(\.\.\., 4, 4\)"):
+        invert_se3(np.eye(3))
+    with pytest.raises(ValueError, match="nx: expected an integer"):
+        GridWindow(ix0=0, iy0=0, nx=1.5, ny=2, resolution=0.1)
+    w = GridWindow(ix0=np.int64(-3), iy0=0, nx=np.int32(4), ny=2, resolution=0.1)
+    assert type(w.ix0) is int and type(w.nx) is int and w.nx == 4

@@ -230,6 +230,12 @@ def test_reference_poses_from_outside_the_dataset(tmp_path, monkeypatch):
         loc.run(drive, progress=False)
     with pytest.raises(ValueError, match="reference_poses"):
         loc.run(drive, reference_poses=drive.reference[:3], progress=False)
+    scaled = drive.reference.copy()
+    scaled[2, :3, :3] *= 2.0
+    with pytest.raises(ValueError, match=r"reference_poses\[2\]: the 3x3 block is not a rotation"):
+        loc.run(drive, reference_poses=scaled, progress=False)
+    with pytest.raises(ValueError, match="seeds: must be >= 0"):
+        loc.run(drive, seeds=[-1], reference_poses=drive.reference, progress=False)
     run = loc.run(drive, reference_poses=drive.reference, progress=False)[0]
     assert run.summary is not None and run.summary.mae["translational"] < 0.5
 

@@ -145,6 +145,8 @@ def test_kld_sample_size_follows_the_spread():
     assert capped == 700
     with pytest.raises(ValueError, match="min_particles"):
         _core.kld_sample_size(tight, w, 0.5, 0.17, 0.05, 3.0, 50, 10, 0)
+    with pytest.raises(ValueError, match="particles: poses must be finite"):
+        _core.kld_sample_size(np.full((500, 3), np.nan), w, 0.5, 0.17, 0.05, 3.0, 30, 500, 0)
 
 
 def test_absurd_draw_counts_are_refused_not_allocated():

@@ -184,6 +184,11 @@ def test_merge_reassociates_landmarks_and_renames_instances():
     assert mt.ids.tolist() == wt.ids.tolist() == [1]
     assert mt.observations.tolist() == [6]
     np.testing.assert_allclose(mt.centers, wt.centers, rtol=1e-12)
+    for bad in (float("nan"), -1.0):
+        with pytest.raises(ValueError, match="radius_m"):
+            a.map.merge(bb.map, radius_m=bad)
+        with pytest.raises(ValueError, match="radius_m"):
+            a.map.consolidate_landmarks(radius_m=bad)
 
 
 def test_merge_keeps_distinct_landmarks_apart():

@@ -138,6 +138,7 @@ def test_missing_scan_is_reported_on_open(written, tmp_path):
     [
         ("images/front/000000.png", b"\x89PNG\r\n\x1a\n garbage", "not a readable PNG"),
         ("perception/front/000000.npz", b"PK\x03\x04 broken", "not a readable .npz"),
+        ("perception/front/000000.npz", b"plain text", r"not a readable \.npz archive \(not a ZIP"),
         ("labels/front/000000.png", b"", "not a readable PNG"),
     ],
 )

@@ -108,10 +108,15 @@ def _read_png(path: Path, mode: str, shape: tuple[int, ...]) -> np.ndarray:
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
+        if not zipfile.is_zipfile(path):
+            # np.load would try it as a pickle and suggest allow_pickle=True
+            raise DriveFormatError(f"{path}: not a readable .npz archive (not a ZIP file)")
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise DriveFormatError(f"{path}: file is missing") from None
+    except DriveFormatError:
+        raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise DriveFormatError(f"{path}: not a readable .npz archive ({exc})") from exc
 

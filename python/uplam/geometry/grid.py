@@ -42,6 +42,11 @@ class GridWindow:
     resolution: float
 
     def __post_init__(self) -> None:
+        for name in ("ix0", "iy0", "nx", "ny"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{name}: expected an integer cell count/index, got {value!r}")
+            object.__setattr__(self, name, int(value))
         if self.nx < 0 or self.ny < 0:
             raise ValueError(f"window size must be >= 0, got nx={self.nx}, ny={self.ny}")
         if not (np.isfinite(self.resolution) and self.resolution > 0):

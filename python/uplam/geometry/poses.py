@@ -13,6 +13,8 @@ import numpy as np
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     """Wrap radians into [-pi, pi)."""
     wrapped = (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+    # (x + pi) % 2pi can round up to 2pi for x just below -pi
+    wrapped = np.where(wrapped >= np.pi, wrapped - 2.0 * np.pi, wrapped)
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
@@ -59,6 +61,8 @@ def compose_se2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def invert_se3(pose: np.ndarray) -> np.ndarray:
     """Inverse of a rigid (..., 4, 4) transform (uses R^T, not a general inverse)."""
     p = np.asarray(pose, dtype=np.float64)
+    if p.ndim < 2 or p.shape[-2:] != (4, 4):
+        raise ValueError(f"pose: expected shape (..., 4, 4), got {p.shape}")
     inv = np.zeros_like(p)
     rt = np.swapaxes(p[..., :3, :3], -1, -2)
     inv[..., :3, :3] = rt

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm.auto import tqdm
 
+from uplam._validation import as_pose
 from uplam.config.models import UplamConfig
 from uplam.data.dataset import Dataset, gt_poses
 from uplam.data.frame import Frame
@@ -132,6 +133,8 @@ class Localizer:
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seeds: need at least one seed")
+        if min(seeds) < 0:
+            raise ValueError(f"seeds: must be >= 0, got {min(seeds)}")
         loc = self.config.localization
         if reference_poses is None:
             reference = gt_poses(dataset)
@@ -141,6 +144,8 @@ class Localizer:
                 raise ValueError(
                     f"reference_poses: expected shape ({n}, 4, 4), got {reference.shape}"
                 )
+            for i, pose in enumerate(reference):
+                as_pose(pose, f"reference_poses[{i}]")
         gt = se2_from_se3(reference) if reference is not None else None
         increments = self._increments(n, seeds, reference, odometry)
         start = self._initial_pose(initial_pose, gt)

@@ -296,6 +296,15 @@ class PanopticMap:
             track_radius_m=self._track_radius_m,
         )
 
+    def _radius(self, radius_m: float | None) -> float:
+        """The landmark association radius, meters: ``radius_m`` or the map's own."""
+        if radius_m is None:
+            return self._track_radius_m
+        radius = float(radius_m)
+        if not (np.isfinite(radius) and radius >= 0.0):
+            raise ValueError(f"radius_m: must be a finite distance >= 0 m, got {radius_m}")
+        return radius
+
     def merge(self, other: PanopticMap, radius_m: float | None = None) -> PanopticMap:
         """The map of the union of both maps' frames (both maps stay unchanged).
 
@@ -314,7 +323,7 @@ class PanopticMap:
                 f"other: grid {other.resolution} m / {other.tile_size} cells per tile differs "
                 f"from {self.resolution} m / {self.tile_size}"
             )
-        radius = self._track_radius_m if radius_m is None else float(radius_m)
+        radius = self._radius(radius_m)
         landmarks, remap_from, remap_to = merge_landmarks(self._landmarks, other._landmarks, radius)
         grid = self._grid.copy()
         grid.merge_from(other._grid, remap_from, remap_to)
@@ -329,7 +338,7 @@ class PanopticMap:
         1, 2, 3, ... in order of first appearance and renamed in the instance layer. Cells
         are otherwise unchanged.
         """
-        radius = self._track_radius_m if radius_m is None else float(radius_m)
+        radius = self._radius(radius_m)
         landmarks, remap_from, remap_to = consolidate_landmarks(self._landmarks, radius)
         grid = self._grid.copy()
         grid.remap_instances(remap_from, remap_to)

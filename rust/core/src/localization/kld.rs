@@ -98,6 +98,12 @@ pub fn kld_sample_size(
             format!("flat length {}", particles.len()),
         ));
     }
+    if let Some(bad) = particles.iter().find(|v| !v.is_finite()) {
+        return Err(CoreError::invalid(
+            "particles",
+            format!("poses must be finite, got {bad}"),
+        ));
+    }
     let cdf = cumulative(weights)?;
     let mut bins: HashSet<(i64, i64, i64)> = HashSet::new();
     let mut n = 0usize;
