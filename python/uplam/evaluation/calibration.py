@@ -33,7 +33,9 @@ class CalibrationCurve:
 def calibration_curve(
     uncertainty: np.ndarray, correct: np.ndarray, bins: int = 10
 ) -> CalibrationCurve:
-    """Bin cells by u~ into ``bins`` equal-width bins of [0, 1] (u~ = 1 falls in the last bin).
+    """Bin cells by u~ into ``bins`` equal-width bins of [0, 1]: a cell goes into bin
+    ``floor(u~ * bins)`` (u~ = 1 into the last); the reported ``edges`` are ``linspace(0, 1)``,
+    which can differ from that rule by one rounding step exactly at an edge (e.g. u~ = 0.7).
 
     uECE = sum_b |B_b| / n * |error_b - uncertainty_b|, error_b = 1 - accuracy_b.
     uncertainty: (n,) values in [0, 1]; correct: (n,) bool.
