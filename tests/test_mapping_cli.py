@@ -299,6 +299,7 @@ def test_map_command_corrupt_ground_truth_fails_before_mapping(drive, tmp_path, 
 def test_map_command_of_a_drive_without_points_writes_an_empty_map(drive, tmp_path, monkeypatch):
     from mapping_helpers import TinyDriveLoader
 
+    _perfect_ground_truth(drive, tmp_path, monkeypatch)
     original = TinyDriveLoader.__getitem__
 
     def no_points(self, index):
@@ -318,6 +319,7 @@ def test_map_command_of_a_drive_without_points_writes_an_empty_map(drive, tmp_pa
     result = CliRunner().invoke(app, ["map", str(drive), "--out", str(out), "--no-progress"])
     assert result.exit_code == 0, result.output
     assert "no observed cells; skipped the PNG" in result.output
+    assert "no observed cells; skipped the scores" in result.output
     assert PanopticMap.load(out / "map.npz").num_cells == 0
     assert not (out / "panoptic.png").exists()
     assert json.loads((out / "summary.json").read_text())["observed_cells"] == 0

@@ -43,6 +43,8 @@ def _why_not_scored(panoptic_map: Any, ground_truth: Any) -> str | None:
     no ground truth to score against)."""
     if ground_truth is None:
         return None
+    if panoptic_map.num_cells == 0:
+        return "the map has no observed cells"
     gt_res = ground_truth.window.resolution
     if abs(panoptic_map.resolution - gt_res) > 1e-9 * gt_res:
         return (
