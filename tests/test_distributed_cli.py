@@ -131,6 +131,7 @@ def test_single_drive_path_is_unchanged(drives, tmp_path):
         (["--workers", "2"], "--workers needs --scheduler"),
         (["--scheduler", "nowhere"], "scheduler"),
         (["--poses", "file:/x.txt"], "one drive's poses"),
+        (["--poses", "kiss-icp"], "would not share a world frame"),
         (["--perception", "nope:1"], "unknown combination"),
         (["--dataloader", "nope"], "unknown dataloader"),
     ],
@@ -150,15 +151,18 @@ def test_missing_poses_fail_clearly(tmp_path, monkeypatch):
     )
     from mapping_helpers import TinyDriveLoader
 
-    path = tmp_path / "tiny"
-    path.mkdir()
-    (path / "tiny-drive.marker").touch()
+    path, other = tmp_path / "tiny", tmp_path / "tiny2"
+    for folder in (path, other):
+        folder.mkdir()
+        (folder / "tiny-drive.marker").touch()
     assert TinyDriveLoader(path).gt_poses is not None
     # TinyDrive frames carry no pose; with gt_poses taken away there is none at all
     monkeypatch.setattr(TinyDriveLoader, "__init__", _no_gt_poses_init(TinyDriveLoader.__init__))
-    result = CliRunner().invoke(app, ["map", str(path), str(path), "--out", str(tmp_path / "o")])
+    result = CliRunner().invoke(app, ["map", str(path), str(other), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2
     assert "no pose_world_vehicle" in result.output
+    twice = CliRunner().invoke(app, ["map", str(path), str(path), "--out", str(tmp_path / "o")])
+    assert twice.exit_code == 2 and "would be counted twice" in twice.output
     np.testing.assert_equal(TinyDriveLoader(path).gt_poses, None)
 
 
@@ -168,3 +172,50 @@ def _no_gt_poses_init(init):
         self.gt_poses = None
 
     return patched
+
+
+def test_build_scratch_is_per_build_and_a_drive_may_be_cut_into_ranges(drives, tmp_path):
+    pytest.importorskip("zarr")
+    from uplam.distributed import DriveSpec, TileStore, build_map
+
+    a, _ = drives
+    store = tmp_path / "s.zarr"
+    mine = tmp_path / "s.zarr.partials"  # a user's folder of the old scratch name
+    mine.mkdir()
+    (mine / "keep.txt").write_text("mine")
+    halves = [DriveSpec(str(a), start=0, stop=10), DriveSpec(str(a), start=10)]
+    build_map(halves, UplamConfig(), store=store)
+    assert (mine / "keep.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir() if "partials" in p.name) == [mine.name]
+    ref = reference_map([FleetDriveLoader(a, frames=24)], UplamConfig())
+    assert TileStore(store).load().raw_cells().equals(ref.raw_cells())
+    with pytest.raises(ValueError, match="overlap"):
+        build_map([DriveSpec(str(a), stop=12), DriveSpec(str(a), start=11)], UplamConfig())
+
+
+def test_a_drive_with_other_classes_is_refused(drives, tmp_path, monkeypatch):
+    from uplam.classes import ClassTaxonomy
+    from uplam.config import UplamConfig as Config
+
+    a, b = drives
+    names = list(Config().taxonomy().names)
+    swapped = Config().taxonomy().to_records()
+    swapped[0]["name"], swapped[1]["name"] = names[1], names[0]
+    monkeypatch.setattr(
+        FleetDriveLoader, "taxonomy", ClassTaxonomy.from_records(swapped), raising=False
+    )
+    for args in ([str(a)], [str(a), str(b)]):
+        result = CliRunner().invoke(app, ["map", *args, "--out", str(tmp_path / "o")])
+        assert result.exit_code == 2, result.output
+        assert f"the drive's classes ({names[1]}, {names[0]}" in result.output
+
+
+def test_the_run_folders_own_store_is_replaced_on_a_rerun(drives, tmp_path):
+    pytest.importorskip("distributed")
+    a, b = drives
+    args = ["map", str(a), str(b), "--out", str(tmp_path / "o"), "--scheduler", "local"]
+    args += ["--workers", "1", "--no-progress"]
+    first = CliRunner().invoke(app, args)
+    second = CliRunner().invoke(app, args)
+    assert first.exit_code == 0 and second.exit_code == 0, second.output
+    assert (tmp_path / "o" / "map.zarr").is_dir()

@@ -372,3 +372,23 @@ def test_build_map_bad_scheduler_and_store(drive, tmp_path):
     (tmp_path / "taken.zarr").mkdir()
     with pytest.raises(FileExistsError, match="already exists"):
         build_map([spec], store=tmp_path / "taken.zarr")
+
+
+def test_gnss_drives_are_reopened_in_the_first_drives_world_frame():
+    from uplam.distributed.drives import ResolvedDrive, share_world_frame
+
+    def drive(path, origin, options=None):
+        return ResolvedDrive(
+            path, "m:C", dict(options or {}), "precomputed", "cpu", None, 0, 5, True, origin
+        )
+
+    a, b = (49.0, 8.4, 110.0), (49.01, 8.41, 112.0)
+    plain = drive("p", None)
+    out = share_world_frame(
+        [plain, drive("a", a), drive("b", b), drive("c", b, {"origin": [0, 0, 0]})]
+    )
+    assert out[0] is plain and out[1].options == {}
+    assert out[2].options == {"origin": list(a)} and out[2].geo_origin == a
+    assert out[3].options == {"origin": [0, 0, 0]}  # an explicit origin stays
+    same = [drive("a", a), drive("a2", a)]
+    assert share_world_frame(same) == same

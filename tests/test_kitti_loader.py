@@ -182,6 +182,26 @@ def test_oxts_poses_and_timestamps(tmp_path: Path, date_dir: Path) -> None:
     assert ds.timestamp_source == "velodyne_points/timestamps.txt"
     assert ds.timestamps == pytest.approx([0.0, 0.103456789, 0.206913578])
     assert oxts_poses(np.array(packets))[2] == pytest.approx(ds.gt_poses[2])
+    assert ds.geo_origin == pytest.approx(packets[0][:3])
+    # with another drive's origin the poses move into that drive's frame
+    shifted = KittiRawDataset(drive_dir, origin=[49.0 - 1e-4, 8.4 - 1e-4, 100.0])
+    assert shifted.geo_origin == pytest.approx([49.0 - 1e-4, 8.4 - 1e-4, 100.0])
+    offset = shifted.gt_poses[:, :3, 3] - ds.gt_poses[:, :3, 3]
+    assert offset == pytest.approx(np.tile(offset[0], (3, 1)), abs=1e-3)  # about one shift
+    assert offset[0] == pytest.approx([7.303, 11.132, 10.0], rel=1e-3)  # east, north, up
+    np.testing.assert_allclose(shifted.gt_poses[:, :3, :3], ds.gt_poses[:, :3, :3])
+    with pytest.raises(ValueError, match="origin"):
+        KittiRawDataset(drive_dir, origin=[95.0, 0.0, 0.0])
+
+
+def test_oxts_poses_of_a_split_drive_share_the_first_origin() -> None:
+    rng = np.random.default_rng(0)
+    steps = rng.normal(0, 1e-5, (20, 2)).cumsum(axis=0)
+    packets = np.c_[49.0 + steps[:, 0], 8.4 + steps[:, 1], np.full(20, 110.0), np.zeros((20, 3))]
+    whole = oxts_poses(packets)
+    second = oxts_poses(packets[12:], origin=packets[0, :3])
+    np.testing.assert_allclose(second, whole[12:], atol=1e-6)
+    assert not np.allclose(oxts_poses(packets[12:])[:, :3, 3], whole[12:, :3, 3], atol=1e-3)
 
 
 def test_parse_timestamps_keeps_nanoseconds(tmp_path: Path) -> None:

@@ -205,7 +205,12 @@ def map_command(
         ),
     ] = "precomputed",
     poses: Annotated[
-        str, typer.Option("--poses", help="Pose source: dataset (default) or file:PATH.")
+        str,
+        typer.Option(
+            "--poses",
+            help="Pose source: dataset (default), file:PATH or kiss-icp (LiDAR odometry; "
+            "the kiss-icp extra of uplam).",
+        ),
     ] = "dataset",
     device: Annotated[
         str, typer.Option("--device", help="Device for network perception (cpu, cuda).")
@@ -251,7 +256,7 @@ def map_command(
     from tqdm import tqdm
 
     from uplam.config import ConfigError, load_config
-    from uplam.data.dataset import gt_map, gt_poses
+    from uplam.data.dataset import check_taxonomy, gt_map, gt_poses
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.io import OutputFolderError, atomic_write_text, create_run_dir, prepare_output_dir
@@ -294,6 +299,7 @@ def map_command(
     dataset = datasets[0]
     try:
         ds = DataloaderRegistry.default().open(dataset, name=dataloader)
+        check_taxonomy(ds, cfg.taxonomy(), str(dataset))
         provider = resolve_perception(perception, device)
         kind, _ = parse_pose_spec(poses)
         if perception == "precomputed" and start < len(ds):
@@ -331,13 +337,13 @@ def map_command(
             if pose is None:
                 raise ValueError(
                     f"frame {i} has no pose_world_vehicle and the dataset no gt_poses; "
-                    "pass --poses file:PATH"
+                    "pass --poses file:PATH or --poses kiss-icp (LiDAR odometry)"
                 )
             report = builder.integrate(frame, provider(frame), pose)
             bar.set_postfix(points=report.integrated, cells=builder.num_cells, refresh=False)
     except ValueError as exc:
         bar.close()
-        raise _fail(str(exc)) from None
+        raise _fail(f"{dataset}: frame {i}: {exc}") from None
     bar.close()
     elapsed = time.perf_counter() - t0
 

@@ -7,6 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from uplam.classes import ClassTaxonomy
 from uplam.data.frame import Frame
 from uplam.data.ground_truth import GroundTruthMap
 
@@ -42,6 +43,19 @@ def gt_map(dataset: Dataset) -> GroundTruthMap | None:
     if value is not None and not isinstance(value, GroundTruthMap):
         raise ValueError("gt_map: expected a GroundTruthMap or None")
     return value
+
+
+def check_taxonomy(dataset: Dataset, taxonomy: ClassTaxonomy, source: str) -> None:
+    """Raise ValueError naming ``source`` when the dataset declares classes (a ``taxonomy``
+    attribute, e.g. a drive folder's meta.json) other than ``taxonomy``, by name and order:
+    its perception channels would be read as the wrong classes."""
+    declared = getattr(dataset, "taxonomy", None)
+    if isinstance(declared, ClassTaxonomy) and declared.names != taxonomy.names:
+        raise ValueError(
+            f"{source}: the drive's classes ({', '.join(declared.names)}) differ from the "
+            f"configuration's ({', '.join(taxonomy.names)}); set the configuration's taxonomy "
+            "to the drive's"
+        )
 
 
 def iter_frames(dataset: Dataset, start: int = 0, stop: int | None = None) -> Iterator[Frame]:

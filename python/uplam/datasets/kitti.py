@@ -190,23 +190,37 @@ def find_calibration_file(folder: str | Path, name: str) -> Path | None:
     return None
 
 
-def oxts_poses(packets: np.ndarray) -> np.ndarray:
+def oxts_poses(packets: np.ndarray, origin: Sequence[float] | None = None) -> np.ndarray:
     """World <- IMU poses (N, 4, 4) float64 from OXTS packets (N, 6+): lat, lon (degrees),
     alt (m), roll, pitch, yaw (radians).
 
-    The standard KITTI conversion: Mercator with scale cos(lat_0) of the first packet, Earth
-    radius 6378137 m; rotation Rz(yaw) Ry(pitch) Rx(roll); translation relative to the first
-    position (East-North-Up world frame).
+    The standard KITTI conversion: Mercator with scale cos(lat_0), Earth radius 6378137 m;
+    rotation Rz(yaw) Ry(pitch) Rx(roll); translation relative to the origin (East-North-Up
+    world frame). origin: (lat, lon, alt) of the world frame's origin, which also sets lat_0;
+    default: the first packet. Drives converted with the same origin share one world frame.
     """
     p = np.asarray(packets, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] < 6:
         raise ValueError(f"packets: expected shape (N, 6+), got {p.shape}")
+    if origin is not None:
+        ref = np.asarray(origin, dtype=np.float64)
+        if ref.shape != (3,) or not np.all(np.isfinite(ref)) or abs(ref[0]) >= 90.0:
+            raise ValueError(f"origin: expected (lat, lon, alt) with |lat| < 90, got {origin}")
+    elif len(p):
+        ref = p[0, :3]
+    else:
+        return np.zeros((0, 4, 4))
     lat, lon, alt, roll, pitch, yaw = (p[:, i] for i in range(6))
-    scale = np.cos(np.deg2rad(lat[0])) if len(p) else 1.0
-    tx = scale * np.deg2rad(lon) * EARTH_RADIUS_M
-    ty = scale * EARTH_RADIUS_M * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0))
-    t = np.stack([tx, ty, alt], axis=1)
-    t = t - t[:1]
+    scale = np.cos(np.deg2rad(ref[0]))
+
+    def mercator(lat: np.ndarray, lon: np.ndarray, alt: np.ndarray) -> np.ndarray:
+        tx = scale * np.deg2rad(lon) * EARTH_RADIUS_M
+        ty = scale * EARTH_RADIUS_M * np.log(np.tan(np.deg2rad(90.0 + lat) / 2.0))
+        return np.stack([tx, ty, alt], axis=-1)
+
+    t = mercator(lat, lon, alt)
+    # default origin: subtract the first packet's own row, as the KITTI devkit does
+    t = t - (t[:1] if origin is None else mercator(ref[:1], ref[1:2], ref[2:3]))
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
@@ -264,16 +278,25 @@ class KittiRawDataset:
     """One KITTI raw drive (``DATE/DATE_drive_XXXX_sync``), see the module docstring.
 
     path: the drive folder; cameras: which of image_00..image_03 to load (default image_02).
+    origin: (lat, lon, alt) of the oxts world frame's origin (see :func:`oxts_poses`);
+    default: the drive's first packet. Several drives mapped together need one origin (the
+    partitioned build passes the first drive's).
     Attributes: ``calibration`` (uplam), ``kitti_calibration`` (the raw matrices),
     ``timestamps (N,)`` seconds, ``timestamp_source``, ``gt_poses`` ((N, 4, 4) world <- vehicle
-    from oxts, or None), ``pose_source`` (text), ``spinning_lidar = True`` (scans are one
-    360-degree Velodyne sweep each; odometry may deskew them by azimuth).
+    from oxts, or None), ``geo_origin`` ((lat, lon, alt) of the world frame, or None without
+    oxts), ``pose_source`` (text), ``spinning_lidar = True`` (scans are one 360-degree
+    Velodyne sweep each; odometry may deskew them by azimuth).
     """
 
     name: ClassVar[str] = "kitti"
     spinning_lidar: ClassVar[bool] = True
 
-    def __init__(self, path: str | Path, cameras: Sequence[str] = ("image_02",)) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        cameras: Sequence[str] = ("image_02",),
+        origin: Sequence[float] | None = None,
+    ) -> None:
         self.path = Path(path)
         if not self.path.is_dir():
             raise FileNotFoundError(f"KITTI drive folder does not exist: {self.path}")
@@ -318,7 +341,8 @@ class KittiRawDataset:
         )
 
         self.timestamps, self.timestamp_source = self._load_timestamps(len(stems))
-        self.gt_poses = self._load_oxts_poses(stems)
+        self.geo_origin: tuple[float, float, float] | None = None
+        self.gt_poses = self._load_oxts_poses(stems, origin)
         self.pose_source = (
             "oxts (GPS/IMU ground truth)" if self.gt_poses is not None else "none (no oxts)"
         )
@@ -390,7 +414,9 @@ class KittiRawDataset:
                 return stamps, str(candidate.relative_to(self.path))
         return np.arange(n, dtype=np.float64) * KITTI_FRAME_PERIOD_S, "assumed 10 Hz"
 
-    def _load_oxts_poses(self, stems: list[str]) -> np.ndarray | None:
+    def _load_oxts_poses(
+        self, stems: list[str], origin: Sequence[float] | None
+    ) -> np.ndarray | None:
         oxts_dir = self.path / "oxts" / "data"
         if not oxts_dir.is_dir():
             return None
@@ -410,4 +436,8 @@ class KittiRawDataset:
             if values.size < 6:
                 raise ValueError(f"{f}: expected 30 oxts values, got {values.size}")
             packets.append(values[:6])
-        return oxts_poses(np.stack(packets))
+        table = np.stack(packets)
+        poses = oxts_poses(table, origin)
+        ref = table[0, :3] if origin is None else origin
+        self.geo_origin = (float(ref[0]), float(ref[1]), float(ref[2]))
+        return poses

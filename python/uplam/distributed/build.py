@@ -40,7 +40,13 @@ from tqdm import tqdm
 
 from uplam.config import UplamConfig
 from uplam.data.registry import DataloaderRegistry
-from uplam.distributed.drives import DriveSpec, Partition, plan_partitions
+from uplam.distributed.drives import (
+    DriveSpec,
+    Partition,
+    ResolvedDrive,
+    plan_partitions,
+    share_world_frame,
+)
 from uplam.distributed.executor import DaskExecutor, LocalExecutor, connect
 from uplam.distributed.landmarks import LandmarkRemap, merge_landmark_tables
 from uplam.distributed.partial import (
@@ -143,7 +149,8 @@ def build_map(
         _zarr()
         if Path(store).exists() and not overwrite:
             raise FileExistsError(f"{store}: already exists (pass overwrite=True to replace it)")
-    resolved = [s.resolved(registry) for s in specs]
+    resolved = share_world_frame([s.resolved(registry, cfg.taxonomy()) for s in specs])
+    _refuse_overlapping_frames(resolved)
     dist = cfg.distributed
     context: AbstractContextManager[Any]
     if client is not None:
@@ -158,14 +165,27 @@ def build_map(
             return job.run(None, None, overwrite)
         # partial maps go to files beside the store, so memory does not grow with the map
         where = Path(store).expanduser().resolve()
-        scratch = where.with_name(where.name + ".partials")
-        if scratch.exists():
-            shutil.rmtree(scratch)
+        # named per build: never a user's folder, never another build's scratch
+        scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
         scratch.mkdir(parents=True)
         try:
             return job.run(where, scratch, overwrite)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _refuse_overlapping_frames(drives: list[ResolvedDrive]) -> None:
+    """A frame given twice would be counted twice: refuse drives whose frame ranges of one
+    path overlap (the same drive cut into disjoint ranges is fine)."""
+    seen: dict[str, list[tuple[int, int]]] = {}
+    for d in drives:
+        for start, stop in seen.get(d.path, []):
+            if d.start < stop and start < d.stop:
+                raise ValueError(
+                    f"drives: {d.path} frames {d.start}..{d.stop} overlap frames "
+                    f"{start}..{stop} given before (they would be counted twice)"
+                )
+        seen.setdefault(d.path, []).append((d.start, d.stop))
 
 
 class _Job:

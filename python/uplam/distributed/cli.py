@@ -60,6 +60,12 @@ def fleet_map(
         kind, _ = parse_pose_spec(poses)
         if kind == "file" and len(datasets) > 1:
             raise ValueError("--poses file:PATH names one drive's poses; give one dataset")
+        if kind == "kiss-icp" and len(datasets) > 1:
+            raise ValueError(
+                "--poses kiss-icp starts each drive's odometry at its own first frame, so "
+                "several drives would not share a world frame; map them one at a time, or "
+                "use poses in one world frame (the drives' own, --poses dataset)"
+            )
         specs = []
         for d, path in enumerate(datasets):
             table = None
@@ -84,8 +90,10 @@ def fleet_map(
         raise _fail(str(exc).strip("'\"")) from None
 
     store_path = store
+    if store_path is not None and Path(store_path).exists():
+        raise _fail(f"--store: {store_path} already exists; remove it or choose another path")
     if store_path is None and scheduler is not None:
-        store_path = run_dir / "map.zarr"
+        store_path = run_dir / "map.zarr"  # the run folder's own: a rerun replaces it
     try:
         result = build_map(
             specs,
@@ -95,6 +103,7 @@ def fleet_map(
             store=store_path,
             registry=registry,
             progress=progress,
+            overwrite=store is None,
         )
     except (KeyError, ValueError, FileNotFoundError, FileExistsError, ImportError, OSError) as exc:
         raise _fail(str(exc).strip("'\"")) from None

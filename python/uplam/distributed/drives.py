@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from uplam.data.dataset import Dataset, gt_poses
+from uplam.classes import ClassTaxonomy
+from uplam.data.dataset import Dataset, check_taxonomy, gt_poses
 from uplam.data.registry import DataloaderRegistry
 
 
@@ -91,9 +92,12 @@ class DriveSpec:
                 raise ValueError(f"poses: expected shape (N, 4, 4), got {poses.shape}")
             object.__setattr__(self, "poses", poses)
 
-    def resolved(self, registry: DataloaderRegistry | None = None) -> ResolvedDrive:
+    def resolved(
+        self, registry: DataloaderRegistry | None = None, taxonomy: ClassTaxonomy | None = None
+    ) -> ResolvedDrive:
         """Resolve the loader to an importable reference and count the frames (opens the
-        drive once here, on the client)."""
+        drive once here, on the client); with ``taxonomy``, a drive that declares other
+        classes is refused."""
         reg = registry if registry is not None else DataloaderRegistry.default()
         if self.dataloader is not None and ":" in self.dataloader:
             reference = self.dataloader
@@ -103,6 +107,8 @@ class DriveSpec:
             loader = reg.get(name)
             reference = loader_reference(loader)
         dataset = loader(Path(self.path), **dict(self.options))
+        if taxonomy is not None:
+            check_taxonomy(dataset, taxonomy, self.path)
         n = len(dataset)
         stop = n if self.stop is None else min(self.stop, n)
         start = min(self.start, stop)
@@ -122,6 +128,7 @@ class DriveSpec:
             start=start,
             stop=stop,
             has_gt_poses=gt_poses(dataset) is not None,
+            geo_origin=getattr(dataset, "geo_origin", None),
         )
 
 
@@ -138,6 +145,9 @@ class ResolvedDrive:
     start: int
     stop: int
     has_gt_poses: bool
+    # (lat, lon, alt) of the drive's world frame when its loader converts GNSS poses (KITTI
+    # oxts); such a loader takes an ``origin`` option to use another drive's frame
+    geo_origin: tuple[float, float, float] | None = None
 
     @property
     def num_frames(self) -> int:
@@ -179,3 +189,23 @@ def plan_partitions(drives: Sequence[ResolvedDrive], chunk_frames: int) -> list[
                 poses = drive.poses[a - drive.start : b - drive.start].copy()
             out.append(Partition(len(out), d, a, b, source, poses))
     return out
+
+
+def share_world_frame(drives: list[ResolvedDrive]) -> list[ResolvedDrive]:
+    """The drives with one world frame: drives whose loader converts GNSS poses each put
+    their world origin at their own first fix (KITTI's convention), so every such drive is
+    reopened with the first one's origin (its ``origin`` loader option), unless an origin is
+    already given. Drives of one origin, or without, come back as they are."""
+    origins = [d.geo_origin for d in drives if d.geo_origin is not None]
+    if len(set(origins)) < 2:
+        return drives
+    reference = origins[0]
+    shared = []
+    for d in drives:
+        if d.geo_origin is None or d.geo_origin == reference or "origin" in d.options:
+            shared.append(d)
+            continue
+        shared.append(
+            replace(d, options={**d.options, "origin": list(reference)}, geo_origin=reference)
+        )
+    return shared

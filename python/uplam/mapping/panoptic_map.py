@@ -301,8 +301,8 @@ class PanopticMap:
         if radius_m is None:
             return self._track_radius_m
         radius = float(radius_m)
-        if not (np.isfinite(radius) and radius >= 0.0):
-            raise ValueError(f"radius_m: must be a finite distance >= 0 m, got {radius_m}")
+        if not (np.isfinite(radius) and radius > 0.0):
+            raise ValueError(f"radius_m: must be a finite distance > 0 m, got {radius_m}")
         return radius
 
     def merge(self, other: PanopticMap, radius_m: float | None = None) -> PanopticMap:

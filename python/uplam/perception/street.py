@@ -11,7 +11,7 @@ Networks (definitions in :mod:`uplam.perception.networks`, weights given by path
   values in [0, 1].
 - ESPNetv2 s = 2.0 (Cityscapes, 20 channels, background last): ``q`` = softmax over the 20
   channels. Input: the image resized to ``espnet_scale`` times its own size, rounded to
-  multiples of 16 (1248x384 for KITTI at scale 1), in [0, 1], ImageNet mean/std.
+  multiples of 16 (1248x368 for KITTI at scale 1), in [0, 1], ImageNet mean/std.
 
 Both networks' logits are resized back to the image size (bilinear) before the softmax.
 Why these input sizes: stretching KITTI's 3.3:1 frames to 640x360 or 1024x512 distorts them
