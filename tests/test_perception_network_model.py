@@ -314,6 +314,15 @@ def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
     assert "validation: mIoU" in res.output
     ckpt = tmp_path / "r/latest/checkpoints/last.safetensors"
     assert ckpt.is_file()
+    # resuming through OUT/latest: the path is read before the new run moves latest
+    more = [a.replace("training.epochs=1", "training.epochs=2") for a in args]
+    res = runner.invoke(app, [*more, "--resume", str(ckpt), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "trained 2 epochs" in res.output, res.output
+    runs = sorted(p.name for p in (tmp_path / "r").iterdir())
+    res = runner.invoke(app, [*args, "--resume", str(tmp_path / "nope.safetensors")])
+    assert res.exit_code == 1 and "--resume: checkpoint not found" in res.output
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == runs  # no empty run folder
     res = runner.invoke(
         app,
         [

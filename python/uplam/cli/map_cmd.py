@@ -251,7 +251,9 @@ def map_command(
     Writes map.npz, panoptic.png, uncertainty.png, map_server.png/.yaml, landmarks.csv,
     frames.csv (per-frame point counters), config.yaml and summary.json into the output folder.
     Several drives, --scheduler or --store: the partitioned build of uplam.distributed (see
-    docs/scaling.md), which also writes the tile store map.zarr.
+    docs/scaling.md); with --scheduler (OUT/map.zarr) or --store PATH it also writes the tile
+    store. A drive with a ground-truth map is scored (metrics.json) by the single-process
+    build only.
     """
     from tqdm import tqdm
 

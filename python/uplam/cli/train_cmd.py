@@ -76,6 +76,11 @@ def train(
             val = open_training_source(data, fmt, "validation")
         else:
             val = None
+        if resume is not None:
+            if not resume.is_file():
+                raise FileNotFoundError(f"--resume: checkpoint not found: {resume}")
+            # resolved before the new run folder moves OUT/latest away from the resumed run
+            resume = resume.resolve()
         run_dir = create_run_dir(out)
         typer.echo(f"run folder: {run_dir}")
         result = run_training(
