@@ -180,3 +180,20 @@ def test_grid_window_layout():
     np.testing.assert_array_equal(inside, [True, True, False])
     xs, ys = win.cell_centers()
     assert xs[0] == pytest.approx(-0.25) and ys[-1] == pytest.approx(0.45)
+
+
+def test_lossy_casts_are_refused_naming_the_argument():
+    from uplam._validation import as_array
+
+    assert as_array(np.array([1.0, 2.0]), "ids", (None,), np.int32).dtype == np.int32
+    with pytest.raises(ValueError, match=r"classes: values 0\.\.300 do not fit uint8"):
+        as_array(np.array([0, 300]), "classes", (None,), np.uint8)
+    with pytest.raises(ValueError, match="instances: expected integer values"):
+        as_array(np.array([2.9, 1.0]), "instances", (None,), np.int32)
+    with pytest.raises(ValueError, match="instances: expected integer values"):
+        as_array(np.array([np.nan]), "instances", (None,), np.int32)
+    with pytest.raises(ValueError, match="valid: expected booleans"):
+        as_array(np.array([0, 2]), "valid", (None,), np.bool_)
+    with pytest.raises(ValueError, match="points: finite values beyond the float32 range"):
+        as_array(np.array([1e39]), "points", (None,), np.float32)
+    assert np.isnan(as_array(np.array([np.nan]), "points", (None,), np.float32)[0])

@@ -230,6 +230,11 @@ def test_nan_odometry_raises_or_is_skipped():
     assert np.all(np.isfinite(pf.particles))
     with pytest.raises(ValueError, match="delta"):
         pf.predict((1.0, 0.0))
+    # finite, but it would move the particles beyond the float64 range: invalid too
+    with pytest.raises(ValueError, match="beyond the float64 range"):
+        pf.predict((1.7e308, 0.0, 0.0))
+    assert not pf.predict((1.7e308, 0.0, 0.0), on_invalid="skip")
+    assert pf.stats.invalid_odometry == 2 and np.all(np.isfinite(pf.particles))
 
 
 def test_uninitialized_and_bad_initialization_raise():
@@ -242,6 +247,28 @@ def test_uninitialized_and_bad_initialization_raise():
         pf.initialize_uniform((5.0, 1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="global_map"):
         ParticleFilter("map")  # type: ignore[arg-type]
+    from uplam.config import UplamConfig
+
+    with pytest.raises(ValueError, match="config: expected the localization section"):
+        ParticleFilter(ROAD, UplamConfig())  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="num_particles: expected an integer"):
+        pf.initialize_gaussian((10.0, -1.75, 0.0), num_particles=2.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="sigma_xy_m"):
+        pf.initialize_gaussian((10.0, -1.75, 0.0), sigma_xy_m=float("nan"))
+
+
+def test_injection_survives_frames_no_tracked_particle_explains():
+    # with the plain mIoU a frame can score every particle -inf (ln 0); the likelihood
+    # averages of the injection must stay finite and keep working afterwards
+    cfg = ablation_config("miou").model_copy(
+        update={"injection": LocalizationConfig().injection.model_copy(update={"enabled": True})}
+    )
+    pf = ParticleFilter(ROAD, cfg, rng=0)
+    pf.initialize_gaussian((20.0, -1.75, 0.0), 0.3, 0.02)
+    pf.update(observe_local_map(ROAD, (20.0, -1.75, 0.0), rng=0))
+    pf._track_likelihood(np.full(pf.num_particles, -np.inf))
+    assert np.isfinite(pf._log_w_slow) and np.isfinite(pf._log_w_fast)
+    assert 0.0 < pf.injection_probability() <= cfg.injection.max_fraction
 
 
 def test_uniform_initialization_covers_the_informative_cells():

@@ -128,7 +128,12 @@ def test_estimate_uses_the_top_fraction_by_weight():
     with pytest.raises(ValueError, match="top_fraction"):
         estimate_pose(parts, w, top_fraction=0.0)
     zero = estimate_pose(parts, np.zeros(100), top_fraction=0.2)  # equal weights, no crash
-    assert zero.used == 20
+    assert zero.used == 100  # all tied: every particle, not the first 20 by index
+    assert zero.x == pytest.approx(parts[:, 0].mean())
+    ties = np.r_[np.full(5, 3.0), np.full(95, 1.0)]  # 5 best, then 95 tied at the cut
+    assert estimate_pose(parts, ties, top_fraction=0.2).used == 100
+    ranked = np.r_[np.full(20, 2.0), np.full(80, 1.0)]
+    assert estimate_pose(parts, ranked, top_fraction=0.2).used == 20
 
 
 def test_kld_sample_size_follows_the_spread():

@@ -24,14 +24,45 @@ def as_array(
     """
     text = shape_text or "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
     try:
-        arr = np.array(value, dtype=dtype, copy=True) if copy else np.asarray(value, dtype=dtype)
+        source = np.asarray(value)
+        _check_lossless_cast(source, np.dtype(dtype), name)
+        arr = np.array(source, dtype=dtype, copy=True) if copy else np.asarray(source, dtype=dtype)
     except (TypeError, ValueError) as exc:
+        if str(exc).startswith(f"{name}: "):
+            raise
         raise ValueError(f"{name}: expected an array of shape {text} ({exc})") from exc
     if arr.ndim != len(shape) or any(
         s is not None and s != g for s, g in zip(shape, arr.shape, strict=True)
     ):
         raise ValueError(f"{name}: expected shape {text}, got {arr.shape}")
     return np.ascontiguousarray(arr)
+
+
+def _check_lossless_cast(source: np.ndarray, target: np.dtype, name: str) -> None:
+    """Raise ValueError when casting ``source`` to ``target`` would change a value."""
+    if source.dtype == target or source.size == 0 or source.dtype.kind not in "biuf":
+        return  # nothing to cast, or left to numpy (which raises for non-numeric input)
+    if target.kind in "iu":
+        if source.dtype.kind == "f" and (
+            not np.all(np.isfinite(source)) or not np.all(source == np.round(source))
+        ):
+            raise ValueError(f"{name}: expected integer values, got NaN, inf or fractions")
+        info = np.iinfo(target)
+        low, high = source.min(), source.max()
+        if low < info.min or high > info.max:
+            raise ValueError(
+                f"{name}: values {low}..{high} do not fit {target.name} ({info.min}..{info.max})"
+            )
+    elif target.kind == "b" and source.dtype.kind != "b":
+        if not np.all((source == 0) | (source == 1)):
+            raise ValueError(f"{name}: expected booleans (0 or 1)")
+    elif (
+        target.kind == "f" and source.dtype.kind == "f" and target.itemsize < source.dtype.itemsize
+    ):
+        with np.errstate(over="ignore"):
+            overflow = np.isfinite(source) & ~np.isfinite(source.astype(target))
+        if np.any(overflow):
+            raise ValueError(f"{name}: finite values beyond the {target.name} range")
 
 
 def as_pose(value: object, name: str) -> np.ndarray:

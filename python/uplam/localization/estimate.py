@@ -38,8 +38,9 @@ def estimate_pose(
 ) -> PoseEstimate:
     """Estimate from (P, 3) particles and (P,) non-negative weights.
 
-    Takes the ``ceil(top_fraction * P)`` particles with the largest weights (at least one;
-    ties keep the lower index), renormalizes their weights (equal weights if they sum to 0)
+    Takes the ``ceil(top_fraction * P)`` particles with the largest weights (at least one),
+    and every particle tied with the last of them (equal weights, e.g. a frame without
+    information, take all particles), renormalizes their weights (equal weights if they sum to 0)
     and returns the weighted mean of x and y, the circular mean
     ``atan2(sum w sin yaw, sum w cos yaw)`` of yaw, and the weighted covariance
     ``sum w d d^T`` with ``d = (x - x_mean, y - y_mean, wrap(yaw - yaw_mean))``.
@@ -54,7 +55,12 @@ def estimate_pose(
         raise ValueError(f"top_fraction: must be in (0, 1], got {top_fraction}")
     w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
     count = max(1, int(np.ceil(top_fraction * parts.shape[0] - 1e-9)))
-    order = np.argsort(-w, kind="stable")[:count]
+    ranked = np.argsort(-w, kind="stable")
+    # particles tied with the last one in are in too: equal weights give no reason to prefer
+    # an index (after resampling the low indices are copies of a few parents)
+    cut = w[ranked[count - 1]]
+    order = ranked[w[ranked] >= cut]
+    count = int(order.size)
     sel, ws = parts[order], w[order]
     total = ws.sum()
     ws = ws / total if total > 0 else np.full(count, 1.0 / count)

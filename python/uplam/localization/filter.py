@@ -104,6 +104,11 @@ class ParticleFilter:
     ) -> None:
         if not isinstance(global_map, GlobalMap):
             raise ValueError("global_map: expected a uplam.localization.GlobalMap")
+        if config is not None and not isinstance(config, LocalizationConfig):
+            raise ValueError(
+                "config: expected the localization section (UplamConfig().localization), "
+                f"got {type(config).__name__}"
+            )
         self.config = config or LocalizationConfig()
         self.global_map = global_map
         self.options = ScoringOptions.from_config(self.config)
@@ -170,8 +175,10 @@ class ParticleFilter:
         n = self._count(num_particles)
         sxy = self.config.init_sigma_xy_m if sigma_xy_m is None else float(sigma_xy_m)
         syaw = self.config.init_sigma_yaw_rad if sigma_yaw_rad is None else float(sigma_yaw_rad)
-        if sxy < 0 or syaw < 0:
-            raise ValueError("sigma_xy_m and sigma_yaw_rad must be >= 0")
+        if not (np.isfinite(sxy) and sxy >= 0 and np.isfinite(syaw) and syaw >= 0):
+            raise ValueError(
+                f"sigma_xy_m, sigma_yaw_rad: must be finite and >= 0, got {sxy}, {syaw}"
+            )
         noise = self.rng.normal(size=(n, 3)) * np.array([sxy, sxy, syaw])
         self.set_particles(p + noise)
         self._reset_recovery()
@@ -199,6 +206,10 @@ class ParticleFilter:
         self._reset_recovery()
 
     def _count(self, num_particles: int | None) -> int:
+        if num_particles is not None and (
+            isinstance(num_particles, bool) or not float(num_particles).is_integer()
+        ):
+            raise ValueError(f"num_particles: expected an integer, got {num_particles!r}")
         n = self.config.num_particles if num_particles is None else int(num_particles)
         if n < 1:
             raise ValueError(f"num_particles: must be >= 1, got {n}")
@@ -221,7 +232,8 @@ class ParticleFilter:
         """Move the particles by the odometry increment ``delta = (dx, dy, dyaw)`` (vehicle
         frame of the previous pose; meters, radians) with per-particle noise.
 
-        A non-finite increment raises ValueError, or with ``on_invalid="skip"`` is counted
+        A non-finite increment (or one that would move particles beyond the float64 range)
+        raises ValueError, or with ``on_invalid="skip"`` is counted
         (``stats.invalid_odometry``) and the particles only get the spread noise. Returns
         False when the increment was invalid.
         """
@@ -230,14 +242,25 @@ class ParticleFilter:
         if d.shape != (3,):
             raise ValueError(f"delta: expected (dx, dy, dyaw), got shape {d.shape}")
         if not np.all(np.isfinite(d)):
-            if on_invalid != "skip":
-                raise ValueError(f"delta: odometry increment is not finite: {d.tolist()}")
-            self.stats.invalid_odometry += 1
-            self._note("invalid_odometry", "non-finite odometry increment: particles only spread")
-            self._spread()
-            return False
-        self.particles = self.motion.apply(self.particles, d, self.rng)
+            return self._invalid_odometry(
+                f"odometry increment is not finite: {d.tolist()}", on_invalid
+            )
+        with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+            moved = self.motion.apply(self.particles, d, self.rng)
+        if not np.all(np.isfinite(moved)):
+            reason = f"odometry increment {d.tolist()} moves particles beyond the float64 range"
+            return self._invalid_odometry(reason, on_invalid)
+        self.particles = moved
         return True
+
+    def _invalid_odometry(self, reason: str, on_invalid: str) -> bool:
+        """Raise, or with ``on_invalid="skip"`` count it and only spread the particles."""
+        if on_invalid != "skip":
+            raise ValueError(f"delta: {reason}")
+        self.stats.invalid_odometry += 1
+        self._note("invalid_odometry", f"{reason}: particles only spread")
+        self._spread()
+        return False
 
     def _spread(self) -> None:
         sigma = np.array(
@@ -312,7 +335,12 @@ class ParticleFilter:
         particles score low, and counting them would keep the injection going by itself once
         it has started."""
         top = np.max(ll)
-        log_mean = float(top + np.log(np.mean(np.exp(ll - top))))
+        if np.isfinite(top):
+            log_mean = float(top + np.log(np.mean(np.exp(ll - top))))
+        elif self._log_w_slow is None:
+            return  # nothing to start the averages from yet
+        else:
+            log_mean = -np.inf  # no tracked particle explains the frame: mean likelihood 0
         if self._log_w_slow is None or self._log_w_fast is None:
             # Start both at the first measurement: no injection until the likelihood drops.
             self._log_w_slow = self._log_w_fast = log_mean

@@ -92,6 +92,12 @@ class Localizer:
         local_maps: LocalMapSource | None = None,
         perception: PerceptionSource | None = None,
     ) -> None:
+        if not isinstance(global_map, GlobalMap):
+            raise ValueError("global_map: expected a uplam.localization.GlobalMap")
+        if config is not None and not isinstance(config, UplamConfig):
+            raise ValueError(
+                f"config: expected a UplamConfig (all sections), got {type(config).__name__}"
+            )
         self.global_map = global_map
         self.config = config or UplamConfig()
         self._local_maps = local_maps

@@ -59,6 +59,8 @@ class GlobalMap:
     _present: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.window, GridWindow):
+            raise ValueError(f"window: expected a GridWindow, got {type(self.window).__name__}")
         ny, nx = self.window.shape
         text = f"({ny}, {nx})"
         k = int(self.num_classes)
@@ -172,8 +174,14 @@ class LocalMap:
         classes = as_array(self.classes, "classes", (m,), np.uint8, shape_text=text)
         unc = as_array(self.uncertainty, "uncertainty", (m,), np.float32, shape_text=text)
         inst = as_array(self.instances, "instances", (m,), np.int32, shape_text=text)
-        if not (np.isfinite(self.resolution) and self.resolution > 0):
-            raise ValueError(f"resolution: must be > 0 meters, got {self.resolution}")
+        if np.any(inst < 0):
+            raise ValueError("instances: ids must be >= 0 (0 = none)")
+        try:
+            resolution = float(self.resolution)
+        except (TypeError, ValueError):
+            resolution = float("nan")
+        if not (np.isfinite(resolution) and resolution > 0):
+            raise ValueError(f"resolution: must be > 0 meters, got {self.resolution!r}")
         if not np.all(np.isfinite(xy)):
             raise ValueError("xy: cell centers contain NaN or inf")
         if not np.all(np.isfinite(unc) & (unc >= 0) & (unc <= 1)):
@@ -185,7 +193,7 @@ class LocalMap:
         object.__setattr__(self, "classes", readonly(np.ascontiguousarray(classes)))
         object.__setattr__(self, "uncertainty", readonly(np.ascontiguousarray(unc)))
         object.__setattr__(self, "instances", readonly(np.ascontiguousarray(inst)))
-        object.__setattr__(self, "resolution", float(self.resolution))
+        object.__setattr__(self, "resolution", resolution)
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])

@@ -36,6 +36,8 @@ def resample_indices(
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if int(n) < 0:
+        raise ValueError(f"n: the number of draws must be >= 0, got {n}")
     w = np.ascontiguousarray(weights, dtype=np.float64)
     return _core.resample(w, int(n), method, draw_seed(rng))
 

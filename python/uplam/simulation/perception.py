@@ -12,11 +12,12 @@ Error model, per frame (seeded per frame, so frames can be generated in any orde
    or occluded plates are missed; a missed one is predicted as void). Detected instances get
    per-frame ids (1..n in random order, as a network's instance head would) and their masks
    grow by 0..``leak_px`` pixels, where the thing class takes a 0.55 share of the score, so
-   points on the pole or facade behind a sign inherit its class and id. A Poisson number
-   (mean ``false_detections_per_frame``) of spurious sign/light blobs of 3-10 px appear on
-   background. On confusable surfaces (sidewalk, bike path, parking bay) the drivable class
-   takes a score ``confusion_score`` in regions covering about ``confusion_fraction`` of
-   each (6 %, 15 %, 30 % by default: asphalt parking bays look most like road), else 0.25.
+   points on the pole or facade behind a sign inherit its class and id. A Poisson number (mean
+   ``false_detections_per_frame``) of spurious sign/light ellipses (radii 1.5-5 px, aspect
+   0.8-1.6) appear on background. On confusable surfaces (sidewalk, bike path, parking bay) the
+   drivable class takes a score ``confusion_score`` in regions covering about
+   ``confusion_fraction`` of each (6 %, 15 %, 30 % by default: asphalt parking bays look most
+   like road), else 0.25.
    The regions follow a smooth field anchored in the world (a 1 m grid with 4 m
    correlation, so the same stretch of pavement is confused from frame to frame) mixed with
    a per-frame field (0.8 : 0.6).
