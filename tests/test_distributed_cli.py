@@ -219,3 +219,18 @@ def test_the_run_folders_own_store_is_replaced_on_a_rerun(drives, tmp_path):
     second = CliRunner().invoke(app, args)
     assert first.exit_code == 0 and second.exit_code == 0, second.output
     assert (tmp_path / "o" / "map.zarr").is_dir()
+
+
+def test_an_in_process_rerun_removes_the_folders_old_store(drives, tmp_path):
+    pytest.importorskip("zarr")
+    a, b = drives
+    out = tmp_path / "o"
+    with_store = CliRunner().invoke(
+        app, ["map", str(a), "--out", str(out), "--store", str(out / "map.zarr"), "--no-progress"]
+    )
+    assert with_store.exit_code == 0 and (out / "map.zarr").is_dir(), with_store.output
+    (out / "notes").mkdir()
+    rerun = CliRunner().invoke(app, ["map", str(a), str(b), "--out", str(out), "--no-progress"])
+    assert rerun.exit_code == 0, rerun.output
+    assert not (out / "map.zarr").exists()  # it described the earlier map
+    assert (out / "notes").is_dir()

@@ -27,6 +27,22 @@ def _fail(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
+def _remove_stale_store(path: Path) -> None:
+    """An earlier run's tile store in the run folder, which this run did not rewrite: removed,
+    so that the folder holds one map. Only a folder that is a uplam tile store is touched."""
+    import shutil
+
+    from uplam.distributed.store import STORE_FORMAT
+
+    meta = path / "zarr.json"
+    try:
+        header = json.loads(meta.read_text(encoding="utf-8"))["attributes"]["uplam"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    if isinstance(header, dict) and header.get("format") == STORE_FORMAT:
+        shutil.rmtree(path)
+
+
 def fleet_map(
     datasets: list[Path],
     *,
@@ -109,6 +125,8 @@ def fleet_map(
         raise _fail(str(exc).strip("'\"")) from None
 
     files: dict[str, Path] = {}
+    if result.store is None:
+        _remove_stale_store(run_dir / "map.zarr")
     if result.store is not None:
         files["store"] = Path(result.store.path)
     built = result.store if result.store is not None else result.map
