@@ -187,8 +187,12 @@ def test_build_scratch_is_per_build_and_a_drive_may_be_cut_into_ranges(drives, t
     build_map(halves, UplamConfig(), store=store)
     assert (mine / "keep.txt").read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir() if "partials" in p.name) == [mine.name]
-    ref = reference_map([FleetDriveLoader(a, frames=24)], UplamConfig())
-    assert TileStore(store).load().raw_cells().equals(ref.raw_cells())
+    ref = reference_map([FleetDriveLoader(a, frames=24)], UplamConfig()).raw_cells()
+    got = TileStore(store).load().raw_cells()
+    # two ranges are two drives to the landmark fold (no track continues across them), so
+    # landmark ids may differ from the whole drive's; every sum and count is the same
+    for name in ("ix", "iy", "counts", "evidence", "log_odds", "latest_alpha"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
     with pytest.raises(ValueError, match="overlap"):
         build_map([DriveSpec(str(a), stop=12), DriveSpec(str(a), start=11)], UplamConfig())
 

@@ -161,21 +161,25 @@ def _table(rows):
     )
 
 
-def test_landmark_fold_first_appearance_ids():
+def test_landmark_fold_across_drives_follows_merges_ids():
     t1 = _table([(1, 2, (0, 0, 2), 10, 1), (2, 3, (5, 0, 2), 10, 2)])
     t2 = _table([(1, 3, (5.2, 0, 2), 30, 3), (2, 2, (9, 0, 2), 10, 1), (3, 2, (0.3, 0, 2), 10, 1)])
     merged, remaps = merge_landmark_tables([t1, t2], 0.5)
-    np.testing.assert_array_equal(merged.ids, [1, 2, 3])
+    # t2's unmatched id 2 is taken by t1: it gets the next id above both tables, 4
+    np.testing.assert_array_equal(merged.ids, [1, 2, 4])
     np.testing.assert_array_equal(merged.class_ids, [2, 3, 2])
     np.testing.assert_array_equal(merged.observations, [2, 5, 1])
     np.testing.assert_array_equal(merged.num_points, [20, 40, 10])
     np.testing.assert_allclose(merged.centers[1], [(5 * 10 + 5.2 * 30) / 40, 0, 2])
     np.testing.assert_array_equal(remaps[0].new, [1, 2])
     np.testing.assert_array_equal(remaps[1].old, [1, 2, 3])
-    np.testing.assert_array_equal(remaps[1].new, [2, 3, 1])
-    # the same association as PanopticMap.merge (greedy, same class, radius)
-    by_merge, _, _ = merge_landmarks(t1, t2, 0.5)
+    np.testing.assert_array_equal(remaps[1].new, [2, 4, 1])
+    # the same table as PanopticMap.merge (greedy, same class, radius; the same ids), so a
+    # consolidation of either gives the same landmarks
+    by_merge, _, new = merge_landmarks(t1, t2, 0.5)
     match_landmarks(by_merge, merged)
+    np.testing.assert_array_equal(by_merge.ids, merged.ids)
+    np.testing.assert_array_equal(new, remaps[1].new)
 
 
 def test_landmark_fold_single_table_and_empty():

@@ -15,13 +15,14 @@ The build, for drives ``D1 .. Dn`` and a cluster (or this process):
    (or hands it back when the build keeps the map in memory);
 4. the client writes the tile index and landmarks and marks the store complete.
 
-Deterministic: the cells are bit-identical to those of one ``MapBuilder`` per drive merged
-in order (fixed-point sums; any partitioning, any number of workers), and so is the landmark
-table (tracks continued across chunk borders; ids by first appearance; point sums up to
-float64 rounding), then consolidated as :meth:`uplam.mapping.MapBuilder.final_map` does
-when ``landmarks.consolidate`` is on. The instance layer keeps, per cell, the smallest id
-among the landmarks hitting it, decided per partial map before renaming: in a cell hit by
-two landmarks it can name the other one than a single-process build does.
+Deterministic: the cells are bit-identical to those of one ``MapBuilder`` per drive merged in
+order (fixed-point sums; any partitioning, any number of workers), and so is the landmark table
+(tracks continued across chunk borders; within a drive ids by first appearance, across drives
+by ``PanopticMap.merge``'s rule; point sums up to float64 rounding), then consolidated as
+:meth:`uplam.mapping.MapBuilder.final_map` does when ``landmarks.consolidate`` is on. The
+instance layer keeps, per cell, the smallest id among the landmarks hitting it, decided per
+partial map before renaming: in a cell hit by two landmarks it can name the other one than a
+single-process build does.
 """
 
 from __future__ import annotations

@@ -14,12 +14,13 @@ Two levels, both in partition order (drives in the order given, chunks in frame 
    drives before it, as ``PanopticMap.merge`` does: same class, the center (mean of all
    points so far) within ``radius_m``, one to one, greedy by distance.
 
-Matched landmarks add their point sums, point counts and observations. Ids are numbered 1, 2,
-3, ... in order of first appearance. Consequently the landmark table does not depend on how
-drives are cut into chunks: for one drive it is the table of ``MapBuilder`` (same ids; point
-sums equal up to float64 rounding, ~1e-15 relative), and for several drives it is the table of
-the drives' maps merged in order with ``PanopticMap.merge`` (same landmarks; ids numbered by
-first appearance instead of ``merge``'s rule).
+Matched landmarks add their point sums, point counts and observations. Within a drive ids are
+numbered 1, 2, 3, ... in order of first appearance (the tracker's ids); across drives they
+follow ``merge``'s rule (an unmatched landmark keeps its id when it is free, else gets the next
+id above both tables'). Consequently the landmark table does not depend on how drives are cut
+into chunks: for one drive it is the table of ``MapBuilder`` (same ids; point sums equal up to
+float64 rounding, ~1e-15 relative), and for several drives it is the table of the drives' maps
+merged in order with ``PanopticMap.merge`` (same ids), so consolidating either gives the same.
 """
 
 from __future__ import annotations
@@ -97,9 +98,10 @@ class LandmarkRemap:
 
 
 class _Accumulator:
-    """Landmarks in order of first appearance (row = id - 1) with their sums."""
+    """Landmarks in rows of first appearance, with their sums and ids (by default row + 1)."""
 
     def __init__(self) -> None:
+        self.ids = np.zeros(0, np.int64)
         self.classes = np.zeros(0, np.int64)
         self.sums = np.zeros((0, 3))
         self.points = np.zeros(0, np.int64)
@@ -108,13 +110,17 @@ class _Accumulator:
     def __len__(self) -> int:
         return int(self.classes.size)
 
-    def add(self, table: LandmarkData, target: np.ndarray) -> np.ndarray:
-        """Add ``table``'s rows to rows ``target`` (-1: new rows, appended in table order);
-        returns the rows every table row went to."""
+    def add(
+        self, table: LandmarkData, target: np.ndarray, new_ids: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Add ``table``'s rows to rows ``target`` (-1: new rows, appended in table order,
+        with ids ``new_ids`` or row + 1); returns the rows every table row went to."""
         target = np.asarray(target, np.int64).copy()
         new = np.flatnonzero(target < 0)
         target[new] = len(self) + np.arange(new.size)
         grow = new.size
+        ids = target[new] + 1 if new_ids is None else np.asarray(new_ids, np.int64)
+        self.ids = np.concatenate([self.ids, ids])
         self.classes = np.concatenate([self.classes, table.class_ids[new].astype(np.int64)])
         self.sums = np.concatenate([self.sums, np.zeros((grow, 3))])
         self.points = np.concatenate([self.points, np.zeros(grow, np.int64)])
@@ -143,14 +149,29 @@ class _Accumulator:
                 target[i] = near[j]
         return target
 
+    def merge_ids(self, table: LandmarkData, target: np.ndarray) -> np.ndarray:
+        """Ids of ``table``'s unmatched rows (``target`` -1) by :func:`merge_landmarks`'s rule:
+        a landmark keeps its id when no landmark here uses it, else gets the next id above
+        every id of both tables."""
+        used = set(self.ids.tolist())
+        next_id = max([0, *used, *table.ids.tolist()]) + 1
+        out = []
+        for i in np.flatnonzero(np.asarray(target) < 0):
+            own = int(table.ids[i])
+            if own in used:
+                own, next_id = next_id, next_id + 1
+            used.add(own)
+            out.append(own)
+        return np.array(out, np.int64)
+
     def data(self) -> LandmarkData:
-        n = len(self)
+        order = np.argsort(self.ids, kind="stable")
         return LandmarkData(
-            ids=np.arange(1, n + 1, dtype=np.int64),
-            class_ids=self.classes.astype(np.uint8),
-            point_sums=self.sums.reshape(n, 3),
-            num_points=self.points.copy(),
-            observations=self.observations.copy(),
+            ids=self.ids[order],
+            class_ids=self.classes[order].astype(np.uint8),
+            point_sums=self.sums.reshape(len(self), 3)[order],
+            num_points=self.points[order],
+            observations=self.observations[order],
         )
 
 
@@ -218,13 +239,16 @@ def merge_landmark_tables(
     for group in groups:
         drive_acc, drive_rows = _fold_drive([items[i] for i in group], radius_m)
         drive_table = drive_acc.data()
-        placed = total.add(drive_table, total.match(drive_table, radius_m))
+        # across drives PanopticMap.merge's rule, ids included, so that the consolidated
+        # table equals merging the drives' maps in order and consolidating
+        target = total.match(drive_table, radius_m)
+        placed = total.add(drive_table, target, total.merge_ids(drive_table, target))
         for i, local in zip(group, drive_rows, strict=True):
             rows[i] = placed[local]
-    if len(total) > np.iinfo(np.int32).max:
+    if total.ids.size and int(total.ids.max()) > np.iinfo(np.int32).max:
         raise ValueError("landmark ids exceed int32, the instance layer's type")
     remaps = [
-        LandmarkRemap(item.table.ids.astype(np.int32), (r + 1).astype(np.int32))
+        LandmarkRemap(item.table.ids.astype(np.int32), total.ids[r].astype(np.int32))
         for item, r in zip(items, rows, strict=True)
     ]
     return total.data(), remaps
