@@ -211,7 +211,7 @@ def test_a_drive_with_other_classes_is_refused(drives, tmp_path, monkeypatch):
     for args in ([str(a)], [str(a), str(b)]):
         result = CliRunner().invoke(app, ["map", *args, "--out", str(tmp_path / "o")])
         assert result.exit_code == 2, result.output
-        assert f"the drive's classes ({names[1]}, {names[0]}" in result.output
+        assert f"its classes ({names[1]}, {names[0]}" in result.output
 
 
 def test_the_run_folders_own_store_is_replaced_on_a_rerun(drives, tmp_path):

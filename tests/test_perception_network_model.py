@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
 import uplam  # noqa: E402
-from uplam.classes import PAPER_TAXONOMY, VOID_ID  # noqa: E402
+from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy  # noqa: E402
 from uplam.config.training import InstanceGroupingConfig, NetworkConfig  # noqa: E402
 from uplam.data import Calibration, CameraCalibration, Frame  # noqa: E402
 from uplam.perception.checkpoint import (  # noqa: E402
@@ -390,3 +390,25 @@ def test_checkpoint_metadata_needs_three_normalization_values():
     data["normalize_std"] = [0.2, 0.2]
     with pytest.raises(CheckpointError, match=r"normalize_std: expected 3 values"):
         CheckpointMeta.from_json(data, "m")
+    for key, value, match in [
+        ("normalize_std", [0.2, 0.0, 0.2], "normalize_std: every value must be > 0"),
+        ("image_scale", -1.0, "image_scale: must be > 0"),
+    ]:
+        bad = {**_meta().to_json(), key: value}
+        with pytest.raises(CheckpointError, match=match):
+            CheckpointMeta.from_json(bad, "m")
+
+
+def test_a_checkpoint_of_other_classes_is_refused_by_uplam_map(tmp_path):
+    from uplam.data.dataset import check_taxonomy
+    from uplam.perception.inference import CheckpointPerception
+
+    seg = EvidentialSegmenter.from_checkpoint(_checkpoint(tmp_path), "cpu")
+    provider = CheckpointPerception(seg)
+    assert provider.taxonomy == seg.meta.taxonomy
+    check_taxonomy(provider, seg.meta.taxonomy, "--perception checkpoint:x")  # same: fine
+    swapped = seg.meta.taxonomy.to_records()
+    swapped[0]["name"], swapped[1]["name"] = swapped[1]["name"], swapped[0]["name"]
+    other = ClassTaxonomy.from_records(swapped)
+    with pytest.raises(ValueError, match="--perception checkpoint:x: its classes"):
+        check_taxonomy(provider, other, "--perception checkpoint:x")

@@ -303,6 +303,7 @@ def map_command(
         ds = DataloaderRegistry.default().open(dataset, name=dataloader)
         check_taxonomy(ds, cfg.taxonomy(), str(dataset))
         provider = resolve_perception(perception, device)
+        check_taxonomy(provider, cfg.taxonomy(), f"--perception {perception}")
         kind, _ = parse_pose_spec(poses)
         if perception == "precomputed" and start < len(ds):
             # fail before a long pose computation (e.g. KISS-ICP) if the drive has none

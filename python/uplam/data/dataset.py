@@ -45,16 +45,17 @@ def gt_map(dataset: Dataset) -> GroundTruthMap | None:
     return value
 
 
-def check_taxonomy(dataset: Dataset, taxonomy: ClassTaxonomy, source: str) -> None:
-    """Raise ValueError naming ``source`` when the dataset declares classes (a ``taxonomy``
-    attribute, e.g. a drive folder's meta.json) other than ``taxonomy``, by name and order:
-    its perception channels would be read as the wrong classes."""
-    declared = getattr(dataset, "taxonomy", None)
+def check_taxonomy(declaring: object, taxonomy: ClassTaxonomy, source: str) -> None:
+    """Raise ValueError naming ``source`` when ``declaring`` (a dataset, e.g. a drive folder
+    with its meta.json, or a perception provider, e.g. a network checkpoint) declares classes
+    (a ``taxonomy`` attribute) other than ``taxonomy``, by name and order: its perception
+    channels would be read as the wrong classes."""
+    declared = getattr(declaring, "taxonomy", None)
     if isinstance(declared, ClassTaxonomy) and declared.names != taxonomy.names:
         raise ValueError(
-            f"{source}: the drive's classes ({', '.join(declared.names)}) differ from the "
+            f"{source}: its classes ({', '.join(declared.names)}) differ from the "
             f"configuration's ({', '.join(taxonomy.names)}); set the configuration's taxonomy "
-            "to the drive's"
+            "to match"
         )
 
 

@@ -61,6 +61,7 @@ def fleet_map(
 ) -> None:
     """Build one map of ``datasets`` and write the run folder (see the module docstring)."""
     from uplam.cli.map_cmd import IMAGE_NAMES, _remove_stale, _write_map_images, _write_tables
+    from uplam.data.dataset import check_taxonomy
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.distributed.build import build_map
@@ -72,7 +73,10 @@ def fleet_map(
         raise _fail("--workers needs --scheduler (local or a scheduler address)")
     registry = DataloaderRegistry.default()
     try:
-        resolve_perception(perception, device)  # fail here, before any worker starts
+        # fail here, before any worker starts
+        check_taxonomy(
+            resolve_perception(perception, device), cfg.taxonomy(), f"--perception {perception}"
+        )
         kind, _ = parse_pose_spec(poses)
         if kind == "file" and len(datasets) > 1:
             raise ValueError("--poses file:PATH names one drive's poses; give one dataset")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -108,13 +109,19 @@ class CheckpointMeta:
             )
         try:
             taxonomy = ClassTaxonomy.from_records(data["classes"])
+            image_scale = float(data["image_scale"])
+            if not (math.isfinite(image_scale) and image_scale > 0):
+                raise ValueError(f"image_scale: must be > 0, got {image_scale}")
+            std = _rgb_triple(data["normalize_std"], "normalize_std")
+            if not all(math.isfinite(v) and v > 0 for v in std):
+                raise ValueError(f"normalize_std: every value must be > 0, got {std}")
             return cls(
                 taxonomy=taxonomy,
                 network=NetworkConfig.model_validate(data["network"]),
                 grouping=InstanceGroupingConfig.model_validate(data["grouping"]),
-                image_scale=float(data["image_scale"]),
+                image_scale=image_scale,
                 normalize_mean=_rgb_triple(data["normalize_mean"], "normalize_mean"),
-                normalize_std=_rgb_triple(data["normalize_std"], "normalize_std"),
+                normalize_std=std,
                 training=dict(data.get("training", {})),
                 epoch=int(data.get("epoch", 0)),
                 global_step=int(data.get("global_step", 0)),

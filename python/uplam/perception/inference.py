@@ -206,6 +206,11 @@ class CheckpointPerception:
         self.segmenter = segmenter
         self.batch_size = batch_size
 
+    @property
+    def taxonomy(self) -> ClassTaxonomy:
+        """The classes of the network's channels (the checkpoint's), which a map must share."""
+        return self.segmenter.meta.taxonomy
+
     def __call__(self, frame: Frame) -> Mapping[str, PerceptionImage]:
         if not frame.images:
             raise ValueError(
