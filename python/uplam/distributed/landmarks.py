@@ -102,6 +102,7 @@ class _Accumulator:
 
     def __init__(self) -> None:
         self.ids = np.zeros(0, np.int64)
+        self._used: set[int] = set()  # self.ids as a set, kept as rows are added
         self.classes = np.zeros(0, np.int64)
         self.sums = np.zeros((0, 3))
         self.points = np.zeros(0, np.int64)
@@ -121,6 +122,7 @@ class _Accumulator:
         grow = new.size
         ids = target[new] + 1 if new_ids is None else np.asarray(new_ids, np.int64)
         self.ids = np.concatenate([self.ids, ids])
+        self._used.update(ids.tolist())
         self.classes = np.concatenate([self.classes, table.class_ids[new].astype(np.int64)])
         self.sums = np.concatenate([self.sums, np.zeros((grow, 3))])
         self.points = np.concatenate([self.points, np.zeros(grow, np.int64)])
@@ -153,14 +155,15 @@ class _Accumulator:
         """Ids of ``table``'s unmatched rows (``target`` -1) by :func:`merge_landmarks`'s rule:
         a landmark keeps its id when no landmark here uses it, else gets the next id above
         every id of both tables."""
-        used = set(self.ids.tolist())
-        next_id = max([0, *used, *table.ids.tolist()]) + 1
+        top = max(int(self.ids.max()) if self.ids.size else 0, int(table.ids.max(initial=0)))
+        next_id = top + 1
+        taken: set[int] = set()  # ids given in this call (self._used grows only in add)
         out = []
         for i in np.flatnonzero(np.asarray(target) < 0):
             own = int(table.ids[i])
-            if own in used:
+            if own in self._used or own in taken:
                 own, next_id = next_id, next_id + 1
-            used.add(own)
+            taken.add(own)
             out.append(own)
         return np.array(out, np.int64)
 
