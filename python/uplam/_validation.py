@@ -19,23 +19,28 @@ def as_array(
     """Return ``value`` as a C-contiguous array of ``dtype``, checked against ``shape``.
 
     ``None`` in ``shape`` accepts any size on that axis. Numeric values are cast to ``dtype``
-    (e.g. float64 points become float32); a non-numeric value or a wrong shape raises
-    ``ValueError`` naming ``name`` and the expected shape.
+    (e.g. float64 points become float32); a non-numeric value, a wrong shape or a cast that
+    would change values (a fraction or NaN into integers, an integer outside the target's
+    range, a finite value beyond float32) raises ``ValueError`` naming ``name``.
     """
     text = shape_text or "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
     try:
         source = np.asarray(value)
-        _check_lossless_cast(source, np.dtype(dtype), name)
+        _check_lossless_cast(source, np.dtype(dtype), name)  # before the cast: no NaN warnings
         arr = np.array(source, dtype=dtype, copy=True) if copy else np.asarray(source, dtype=dtype)
+    except LossyCastError:
+        raise
     except (TypeError, ValueError) as exc:
-        if str(exc).startswith(f"{name}: "):
-            raise
         raise ValueError(f"{name}: expected an array of shape {text} ({exc})") from exc
     if arr.ndim != len(shape) or any(
         s is not None and s != g for s, g in zip(shape, arr.shape, strict=True)
     ):
         raise ValueError(f"{name}: expected shape {text}, got {arr.shape}")
     return np.ascontiguousarray(arr)
+
+
+class LossyCastError(ValueError):
+    """A cast to the expected dtype would change values."""
 
 
 def _check_lossless_cast(source: np.ndarray, target: np.dtype, name: str) -> None:
@@ -46,23 +51,23 @@ def _check_lossless_cast(source: np.ndarray, target: np.dtype, name: str) -> Non
         if source.dtype.kind == "f" and (
             not np.all(np.isfinite(source)) or not np.all(source == np.round(source))
         ):
-            raise ValueError(f"{name}: expected integer values, got NaN, inf or fractions")
+            raise LossyCastError(f"{name}: expected integer values, got NaN, inf or fractions")
         info = np.iinfo(target)
         low, high = source.min(), source.max()
         if low < info.min or high > info.max:
-            raise ValueError(
+            raise LossyCastError(
                 f"{name}: values {low}..{high} do not fit {target.name} ({info.min}..{info.max})"
             )
     elif target.kind == "b" and source.dtype.kind != "b":
         if not np.all((source == 0) | (source == 1)):
-            raise ValueError(f"{name}: expected booleans (0 or 1)")
+            raise LossyCastError(f"{name}: expected booleans (0 or 1)")
     elif (
         target.kind == "f" and source.dtype.kind == "f" and target.itemsize < source.dtype.itemsize
     ):
         with np.errstate(over="ignore"):
             overflow = np.isfinite(source) & ~np.isfinite(source.astype(target))
         if np.any(overflow):
-            raise ValueError(f"{name}: finite values beyond the {target.name} range")
+            raise LossyCastError(f"{name}: finite values beyond the {target.name} range")
 
 
 def as_pose(value: object, name: str) -> np.ndarray:

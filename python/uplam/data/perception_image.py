@@ -168,11 +168,15 @@ class PerceptionImage:
         e = np.exp(o)
         return (e / e.sum(axis=2, keepdims=True)).astype(np.float32)
 
-    def logits_or_recovered(self) -> np.ndarray:
-        """The logits o, (H, W, K) float64: the kept ones, else ``softplus^-1(alpha - 1)``."""
+    def logits_or_recovered(
+        self, rows: np.ndarray | None = None, cols: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The logits o, float64: the kept ones, else ``softplus^-1(alpha - 1)``; (H, W, K),
+        or (M, K) at the pixels ``rows, cols`` without converting the whole image."""
+        at = (slice(None), slice(None)) if rows is None or cols is None else (rows, cols)
         if self.logits is not None:
-            return self.logits.astype(np.float64)
-        return inverse_softplus(self.alpha.astype(np.float64) - 1.0)
+            return self.logits[at].astype(np.float64)
+        return inverse_softplus(self.alpha[at].astype(np.float64) - 1.0)
 
     def softmax_log_odds(self) -> np.ndarray:
         """``log(q / (1 - q))`` of the softmax probabilities, (H, W, K) float64 (see

@@ -83,7 +83,8 @@ def _png_bytes(array: np.ndarray) -> bytes:
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
     buf = io.BytesIO()
-    named: dict[str, Any] = dict(arrays)  # numpy's stub would read a key as allow_pickle
+    # typed as Any: numpy's type annotations would take a key named allow_pickle as that flag
+    named: dict[str, Any] = dict(arrays)
     (np.savez_compressed if compress else np.savez)(buf, **named)
     return buf.getvalue()
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from uplam._validation import as_array, readonly
 from uplam.data.calibration import Calibration
-from uplam.data.perception_image import PerceptionImage, inverse_softplus, softmax_log_odds
+from uplam.data.perception_image import PerceptionImage, softmax_log_odds
 from uplam.mapping.quantization import LOG_ODDS_MAX
 
 
@@ -150,12 +150,8 @@ class AugmentedPoints:
 def pixel_log_odds(per: PerceptionImage, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """``log(q / (1 - q))`` at the given pixels, (M, K) float32, clamped to +-``LOG_ODDS_MAX``:
     ``per.softmax_log_odds()[rows, cols]`` without computing the whole image."""
-    o = (
-        per.logits[rows, cols].astype(np.float64)
-        if per.logits is not None
-        else inverse_softplus(per.alpha[rows, cols].astype(np.float64) - 1.0)
-    )
-    return np.clip(softmax_log_odds(o), -LOG_ODDS_MAX, LOG_ODDS_MAX).astype(np.float32)
+    lo = softmax_log_odds(per.logits_or_recovered(rows, cols))
+    return np.clip(lo, -LOG_ODDS_MAX, LOG_ODDS_MAX).astype(np.float32)
 
 
 def _check_perception(

@@ -101,7 +101,8 @@ def save_prediction(
             raise ValueError(f"logits: expected (H, W, K + 1), got {lg.shape}")
         arrays["logits"] = lg
     buf = io.BytesIO()
-    named: dict[str, Any] = dict(arrays)  # numpy's stub would read a key as allow_pickle
+    # typed as Any: numpy's type annotations would take a key named allow_pickle as that flag
+    named: dict[str, Any] = dict(arrays)
     np.savez_compressed(buf, **named)
     paths = [out / f"{stem}.npz"]
     atomic_write_bytes(paths[0], buf.getvalue())
