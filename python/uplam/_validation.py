@@ -71,15 +71,18 @@ def _check_lossless_cast(source: np.ndarray, target: np.dtype, name: str) -> Non
 
 
 def as_pose(value: object, name: str) -> np.ndarray:
-    """A (4, 4) float64 rigid transform with a finite, orthonormal rotation block."""
+    """A (4, 4) float64 rigid transform with a finite, orthonormal rotation block (``R R^T``
+    within 1e-5 of the identity, det R > 0; the last row within 1e-9 of [0, 0, 0, 1])."""
     pose = as_array(value, name, (4, 4), np.float64, copy=True)
     if not np.all(np.isfinite(pose)):
         raise ValueError(f"{name}: pose contains NaN or inf")
-    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+    if np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
         raise ValueError(f"{name}: last row of a rigid transform must be [0, 0, 0, 1]")
     rot = pose[:3, :3]
-    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-5) or np.linalg.det(rot) < 0:
+    if np.abs(rot @ rot.T - np.eye(3)).max() > 1e-5 or np.linalg.det(rot) <= 0:
         raise ValueError(f"{name}: the 3x3 block is not a rotation matrix")
+    # within the tolerance the last row is exact, as the compiled core requires
+    pose[3] = [0.0, 0.0, 0.0, 1.0]
     return pose
 
 

@@ -43,7 +43,8 @@ def resample_indices(
 
 
 def normalized_weights(log_weights: np.ndarray) -> np.ndarray:
-    """exp(log w - logsumexp(log w)): (P,) weights summing to 1 (NaN if none is finite)."""
+    """exp(log w - logsumexp(log w)): (P,) weights summing to 1. All NaN when no weight is
+    finite or any is NaN (the filter replaces NaN scores before it gets here)."""
     lw = np.asarray(log_weights, dtype=np.float64)
     top = np.max(lw) if lw.size else -np.inf
     if not np.isfinite(top):

@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 
 from uplam import _core
-from uplam._validation import readonly
+from uplam._validation import as_array, readonly
 from uplam.classes import ClassTaxonomy
 from uplam.data.landmarks import LandmarkTable
 from uplam.geometry.grid import GridWindow
@@ -92,7 +92,7 @@ class RawCells:
 
     ix, iy: (M,) int64; counts: (M,) uint32 measurements; evidence: (M, K) uint64 sums of
     alpha in quanta of 2^-20; log_odds: (M, K) int64 sums of log(q / (1 - q)) in quanta of
-    2^-32; latest_alpha: (M, K) float32 alpha of the latest measurement; latest_timestamp: (M,)
+    2^-24; latest_alpha: (M, K) float32 alpha of the latest measurement; latest_timestamp: (M,)
     float64 seconds; instances: (M,) int32 landmark ids (0 = none).
     """
 
@@ -375,14 +375,14 @@ class PanopticMap:
             float(resolution),
             int(tile_size),
             k,
-            np.ascontiguousarray(raw.ix, np.int64),
-            np.ascontiguousarray(raw.iy, np.int64),
-            np.ascontiguousarray(raw.counts, np.uint32),
-            np.ascontiguousarray(raw.evidence, np.uint64),
-            np.ascontiguousarray(raw.log_odds, np.int64),
-            np.ascontiguousarray(raw.latest_alpha, np.float32),
-            np.ascontiguousarray(raw.latest_timestamp, np.float64),
-            np.ascontiguousarray(raw.instances, np.int32),
+            as_array(raw.ix, "ix", (None,), np.int64),
+            as_array(raw.iy, "iy", (None,), np.int64),
+            as_array(raw.counts, "counts", (None,), np.uint32),
+            as_array(raw.evidence, "evidence", (None, k), np.uint64),
+            as_array(raw.log_odds, "log_odds", (None, k), np.int64),
+            as_array(raw.latest_alpha, "latest_alpha", (None, k), np.float32),
+            as_array(raw.latest_timestamp, "latest_timestamp", (None,), np.float64),
+            as_array(raw.instances, "instances", (None,), np.int32),
         )
         data = landmarks if landmarks is not None else LandmarkData.empty()
         known = set(int(x) for x in data.ids)

@@ -1,29 +1,29 @@
 //! Mapping of `CoreError` to Python exceptions.
 //!
-//! `UplamError` is the base; shape and parameter problems also derive from `ValueError`, so
-//! callers may catch either.
+//! `UplamError` is the base of both and derives from `ValueError` (every core error is a
+//! problem with an argument), so callers may catch either.
 
 use pyo3::create_exception;
-use pyo3::exceptions::{PyException, PyValueError};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use uplam_core::CoreError;
 
 create_exception!(
     _core,
     UplamError,
-    PyException,
+    PyValueError,
     "Base class of errors raised by uplam._core."
 );
 create_exception!(
     _core,
     ShapeError,
-    PyValueError,
+    UplamError,
     "An array argument has the wrong shape, dtype or memory layout."
 );
 create_exception!(
     _core,
     InvalidParameterError,
-    PyValueError,
+    UplamError,
     "A scalar argument is outside its valid range."
 );
 

@@ -199,11 +199,7 @@ fn kld_sample_size<'py>(
 /// kld_required_particles(k, epsilon, z) -> float: Fox 2003's n(k), rounded up.
 #[pyfunction]
 fn kld_required_particles(k: usize, epsilon: f64, z: f64) -> PyResult<f64> {
-    if !(epsilon.is_finite() && epsilon > 0.0) {
-        return Err(InvalidParameterError::new_err(format!(
-            "epsilon: must be > 0, got {epsilon}"
-        )));
-    }
+    loc::check_bound_parameters(epsilon, z).map_err(core_err)?;
     Ok(loc::kld_required_particles(k, epsilon, z))
 }
 
@@ -216,8 +212,10 @@ fn pcg64_uniform<'py>(py: Python<'py>, seed: u64, n: usize) -> PyResult<Bound<'p
             loc::MAX_DRAWS
         )));
     }
-    let mut rng = Pcg64::new(seed);
-    let v: Vec<f64> = (0..n).map(|_| rng.next_f64()).collect();
+    let v: Vec<f64> = py.detach(|| {
+        let mut rng = Pcg64::new(seed);
+        (0..n).map(|_| rng.next_f64()).collect()
+    });
     Ok(PyArray1::from_vec(py, v))
 }
 

@@ -3,7 +3,7 @@
 //! Arrays are validated here (shape, dtype, C order) and every core call runs with the GIL
 //! released. The Python layer (`uplam.mapping`) wraps this class; use that instead.
 
-use nalgebra::{IsometryMatrix3, Matrix3, Rotation3, Translation3};
+use nalgebra::{IsometryMatrix3, Rotation3, Translation3};
 use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyArray1, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -24,27 +24,9 @@ fn aggregator(method: &str) -> PyResult<Aggregator> {
 }
 
 fn pose_from(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<IsometryMatrix3<f64>> {
-    let arr = validate::array::<f64>(obj, name, &[Some(4), Some(4)], "(4, 4)")?;
-    let v = arr.as_slice()?;
-    if !v.iter().all(|x| x.is_finite()) {
-        return Err(ShapeError::new_err(format!(
-            "{name}: pose contains NaN or inf"
-        )));
-    }
-    if (v[12], v[13], v[14], v[15]) != (0.0, 0.0, 0.0, 1.0) {
-        return Err(ShapeError::new_err(format!(
-            "{name}: last row of a rigid transform must be [0, 0, 0, 1]"
-        )));
-    }
-    let r = Matrix3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
-    let err = (r * r.transpose() - Matrix3::identity()).abs().max();
-    if err > 1e-5 || r.determinant() < 0.0 {
-        return Err(ShapeError::new_err(format!(
-            "{name}: the 3x3 block is not a rotation matrix"
-        )));
-    }
+    let (r, t) = validate::rigid_pose(obj, name)?;
     Ok(IsometryMatrix3::from_parts(
-        Translation3::new(v[3], v[7], v[11]),
+        Translation3::from(t),
         Rotation3::from_matrix_unchecked(r),
     ))
 }
@@ -154,8 +136,8 @@ impl PyPanopticGrid {
     }
 
     /// A deep copy.
-    fn copy(&self) -> Self {
-        self.clone()
+    fn copy(&self, py: Python<'_>) -> Self {
+        py.detach(|| self.clone())
     }
 
     /// integrate(points, pose_world_lidar, alpha, log_odds, instances, timestamp) -> dict

@@ -1,6 +1,6 @@
 //! Bindings of `uplam_core::sim`: the ray-cast scene of the synthetic drive.
 
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion};
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
@@ -19,26 +19,9 @@ use crate::validate;
 
 /// A (4, 4) float64 rigid transform -> Isometry3, rejecting non-rigid matrices.
 fn isometry(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Isometry3<f64>> {
-    let arr = validate::array::<f64>(obj, name, &[Some(4), Some(4)], "(4, 4)")?;
-    let m = arr.as_slice()?;
-    if m.iter().any(|v| !v.is_finite()) {
-        return Err(InvalidParameterError::new_err(format!(
-            "{name}: pose contains NaN or inf"
-        )));
-    }
-    let r = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
-    let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
-    let last_row_ok = m[12].abs() < 1e-9 && m[13].abs() < 1e-9 && m[14].abs() < 1e-9;
-    if ortho > 1e-6 || r.determinant() <= 0.0 || !last_row_ok || (m[15] - 1.0).abs() > 1e-9 {
-        return Err(InvalidParameterError::new_err(format!(
-            "{name}: not a rigid transform (the 3x3 block must be a rotation, last row 0 0 0 1)"
-        )));
-    }
+    let (r, t) = validate::rigid_pose(obj, name)?;
     let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Ok(Isometry3::from_parts(
-        Translation3::new(m[3], m[7], m[11]),
-        rot,
-    ))
+    Ok(Isometry3::from_parts(Translation3::from(t), rot))
 }
 
 fn ids<'py, T: numpy::Element + Copy>(

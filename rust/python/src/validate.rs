@@ -5,7 +5,9 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::errors::ShapeError;
+use nalgebra::{Matrix3, Vector3};
+
+use crate::errors::{InvalidParameterError, ShapeError};
 
 /// A readonly, C-contiguous numpy array of element type `T`, checked against `expected`.
 ///
@@ -17,7 +19,7 @@ pub fn array<'py, T: Element>(
     expected: &[Option<usize>],
     shape_text: &str,
 ) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
-    let dtype_name = std::any::type_name::<T>();
+    let dtype_name = numpy_dtype_name(std::any::type_name::<T>());
     let untyped = obj.cast::<PyUntypedArray>().map_err(|_| {
         ShapeError::new_err(format!(
             "{name}: expected a numpy array of shape {shape_text} and dtype {dtype_name}, got {}",
@@ -53,6 +55,50 @@ pub fn array<'py, T: Element>(
     typed
         .try_readonly()
         .map_err(|e| ShapeError::new_err(format!("{name}: array is not readable ({e})")))
+}
+
+/// A (4, 4) float64 rigid transform: its rotation block and translation. The last row must
+/// be within 1e-9 of `[0, 0, 0, 1]` and `R R^T` within 1e-5 of the identity with det R > 0
+/// (the tolerances of `uplam._validation.as_pose`).
+pub fn rigid_pose(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Matrix3<f64>, Vector3<f64>)> {
+    let arr = array::<f64>(obj, name, &[Some(4), Some(4)], "(4, 4)")?;
+    let v = arr.as_slice()?;
+    if !v.iter().all(|x| x.is_finite()) {
+        return Err(InvalidParameterError::new_err(format!(
+            "{name}: pose contains NaN or inf"
+        )));
+    }
+    let last_row = [v[12], v[13], v[14], v[15] - 1.0];
+    if last_row.iter().any(|x| x.abs() > 1e-9) {
+        return Err(InvalidParameterError::new_err(format!(
+            "{name}: last row of a rigid transform must be [0, 0, 0, 1]"
+        )));
+    }
+    let r = Matrix3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
+    let err = (r * r.transpose() - Matrix3::identity()).abs().max();
+    if err > 1e-5 || r.determinant() <= 0.0 {
+        return Err(InvalidParameterError::new_err(format!(
+            "{name}: the 3x3 block is not a rotation matrix"
+        )));
+    }
+    Ok((r, Vector3::new(v[3], v[7], v[11])))
+}
+
+/// numpy's name of a Rust element type, as users write it (`float32`, not `f32`).
+fn numpy_dtype_name(rust_name: &str) -> &str {
+    match rust_name {
+        "f64" => "float64",
+        "f32" => "float32",
+        "i64" => "int64",
+        "i32" => "int32",
+        "i16" => "int16",
+        "i8" => "int8",
+        "u64" => "uint64",
+        "u32" => "uint32",
+        "u16" => "uint16",
+        "u8" => "uint8",
+        other => other,
+    }
 }
 
 fn type_label(obj: &Bound<'_, PyAny>) -> String {

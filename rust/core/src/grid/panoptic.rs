@@ -26,6 +26,7 @@ use super::quantize::{
 };
 use super::record::{replaces, Layout, RecordShape};
 use super::tile::Tile;
+use crate::buffer::try_filled;
 use crate::error::{CoreError, Result};
 use crate::geometry::check_resolution;
 
@@ -33,10 +34,13 @@ use crate::geometry::check_resolution;
 pub const VOID_ID: u8 = 255;
 /// Largest number of classes (ids 0..K-1 must leave `VOID_ID` free).
 pub const MAX_CLASSES: usize = 254;
-/// Largest tile edge in cells.
-pub const MAX_TILE_SIZE: usize = 4096;
+/// Largest tile edge in cells (as `mapping.tile_size_cells`): a touched tile's slot index
+/// costs 4 MiB at this size.
+pub const MAX_TILE_SIZE: usize = 1024;
 /// Largest dense window (cells) one export may allocate.
 pub const MAX_WINDOW_CELLS: usize = 1 << 30;
+/// Largest dense export in bytes (all layers together).
+pub const MAX_WINDOW_BYTES: usize = 1 << 34;
 
 /// Grid geometry and class count.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -149,7 +153,7 @@ pub struct RawCells {
     pub counts: Vec<u32>,
     /// (M, K) evidence sums, quanta of alpha (`2^-20`).
     pub evidence: Vec<u64>,
-    /// (M, K) log-odds sums, quanta of `2^-32`.
+    /// (M, K) log-odds sums, quanta of `2^-24`.
     pub log_odds: Vec<i64>,
     /// (M, K) alpha of each cell's latest measurement.
     pub latest_alpha: Vec<f32>,
@@ -538,6 +542,18 @@ impl PanopticGrid {
                     ),
                 )
             })?;
+        // class u8 + uncertainty f32 + count u32 + instance i32 (+ K f32 probabilities)
+        let bytes_per_cell = 13 + if with_probabilities { 4 * k } else { 0 };
+        if cells.saturating_mul(bytes_per_cell) > MAX_WINDOW_BYTES {
+            return Err(CoreError::invalid(
+                "window",
+                format!(
+                    "{} x {} cells of {bytes_per_cell} bytes exceed the export limit of \
+                     {MAX_WINDOW_BYTES} bytes",
+                    window.nx, window.ny
+                ),
+            ));
+        }
         let ends = (
             i64::try_from(window.nx)
                 .ok()
@@ -551,14 +567,14 @@ impl PanopticGrid {
         }
         let mut out = CellLayers {
             probabilities: if with_probabilities {
-                vec![1.0 / k as f32; cells * k]
+                try_filled("window", 1.0 / k as f32, cells * k)?
             } else {
                 Vec::new()
             },
-            classes: vec![VOID_ID; cells],
-            uncertainty: vec![1.0; cells],
-            counts: vec![0; cells],
-            instances: vec![0; cells],
+            classes: try_filled("window", VOID_ID, cells)?,
+            uncertainty: try_filled("window", 1.0, cells)?,
+            counts: try_filled("window", 0, cells)?,
+            instances: try_filled("window", 0, cells)?,
         };
         if cells == 0 {
             return Ok(out);

@@ -16,7 +16,7 @@
 use std::collections::HashSet;
 
 use crate::error::{CoreError, Result};
-use crate::localization::resampling::cumulative;
+use crate::localization::resampling::{cumulative, MAX_DRAWS};
 use crate::localization::rng::Pcg64;
 
 #[derive(Debug, Clone, Copy)]
@@ -31,19 +31,16 @@ pub struct KldOptions {
 
 impl KldOptions {
     fn check(&self) -> Result<()> {
-        for (name, v) in [
-            ("bin_xy", self.bin_xy),
-            ("bin_yaw", self.bin_yaw),
-            ("epsilon", self.epsilon),
-        ] {
+        for (name, v) in [("bin_xy", self.bin_xy), ("bin_yaw", self.bin_yaw)] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(CoreError::invalid(name, format!("must be > 0, got {v}")));
             }
         }
-        if !self.z.is_finite() {
+        check_bound_parameters(self.epsilon, self.z)?;
+        if self.max_particles > MAX_DRAWS {
             return Err(CoreError::invalid(
-                "z",
-                format!("must be finite, got {}", self.z),
+                "max_particles",
+                format!("at most {MAX_DRAWS}, got {}", self.max_particles),
             ));
         }
         if self.min_particles == 0 || self.min_particles > self.max_particles {
@@ -59,7 +56,25 @@ impl KldOptions {
     }
 }
 
-/// `n(k)` of Fox 2003 (1 for `k <= 1`), rounded up.
+/// Checks the parameters of [`kld_required_particles`]: `epsilon > 0` and `z >= 0` (the upper
+/// `1 - delta` quantile for `delta <= 0.5`), both finite.
+pub fn check_bound_parameters(epsilon: f64, z: f64) -> Result<()> {
+    if !(epsilon.is_finite() && epsilon > 0.0) {
+        return Err(CoreError::invalid(
+            "epsilon",
+            format!("must be finite and > 0, got {epsilon}"),
+        ));
+    }
+    if !(z.is_finite() && z >= 0.0) {
+        return Err(CoreError::invalid(
+            "z",
+            format!("must be finite and >= 0 (a normal quantile for delta <= 0.5), got {z}"),
+        ));
+    }
+    Ok(())
+}
+
+/// `n(k)` of Fox 2003 (1 for `k <= 1`), rounded up; see [`check_bound_parameters`].
 pub fn kld_required_particles(k: usize, epsilon: f64, z: f64) -> f64 {
     if k <= 1 {
         return 1.0;

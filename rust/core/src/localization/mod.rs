@@ -11,7 +11,7 @@ pub mod resampling;
 pub mod rng;
 pub mod scoring;
 
-pub use kld::{kld_required_particles, kld_sample_size, KldOptions};
+pub use kld::{check_bound_parameters, kld_required_particles, kld_sample_size, KldOptions};
 pub use resampling::{copy_counts, resample_indices, ResamplingMethod, MAX_DRAWS};
 pub use rng::Pcg64;
 pub use scoring::{

@@ -248,6 +248,19 @@ impl LocalCells<'_> {
                 ));
             }
         }
+        // NaN uncertainty drops the cell (as non-finite points elsewhere); below 0 is an error.
+        if let Some(u) = self.uncertainty.iter().find(|u| **u < 0.0) {
+            return Err(CoreError::invalid(
+                "local_uncertainty",
+                format!("must be >= 0, got {u}"),
+            ));
+        }
+        if let Some(i) = self.instances.iter().find(|i| **i < 0) {
+            return Err(CoreError::invalid(
+                "local_instances",
+                format!("ids must be >= 0 (0 = none), got {i}"),
+            ));
+        }
         Ok(m)
     }
 }

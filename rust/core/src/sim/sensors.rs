@@ -13,6 +13,17 @@ use crate::sim::shapes::Face;
 pub const MATERIAL_NONE: u8 = 255;
 /// Rays per rayon work item; small batches balance well, large ones amortize scheduling.
 const MIN_RAYS_PER_TASK: usize = 512;
+/// Most rays one LiDAR revolution or one image may cast (8192 x 8192 pixels).
+pub const MAX_RAYS: usize = 1 << 26;
+
+fn check_ray_count(name: &'static str, a: usize, b: usize) -> Result<usize> {
+    a.checked_mul(b).filter(|&n| n <= MAX_RAYS).ok_or_else(|| {
+        CoreError::invalid(
+            name,
+            format!("{a} x {b} rays exceed the limit of {MAX_RAYS}"),
+        )
+    })
+}
 
 /// One ray's result.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -102,6 +113,7 @@ impl LidarSpec {
         if self.azimuth_steps == 0 {
             return Err(CoreError::invalid("azimuth_steps", "must be > 0"));
         }
+        check_ray_count("azimuth_steps", self.elevations.len(), self.azimuth_steps)?;
         if !(self.min_range.is_finite()
             && self.max_range.is_finite()
             && 0.0 <= self.min_range
@@ -193,6 +205,7 @@ impl PinholeSpec {
                 "width and height must be > 0",
             ));
         }
+        check_ray_count("image size", self.width, self.height)?;
         if !(self.max_depth.is_finite() && self.max_depth > 0.0) {
             return Err(CoreError::invalid(
                 "max_depth",
@@ -260,10 +273,15 @@ pub fn cast_rays(
             format!("length {}", t_max.len()),
         ));
     }
-    if origins.iter().chain(dirs).any(|v| !v.is_finite()) || t_max.iter().any(|t| t.is_nan()) {
+    for (name, values) in [("origins", origins), ("dirs", dirs)] {
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(CoreError::invalid(name, "must be finite"));
+        }
+    }
+    if t_max.iter().any(|t| t.is_nan()) {
         return Err(CoreError::invalid(
-            "origins",
-            "ray origins, directions and limits must be finite (t_max may be +inf)",
+            "t_max",
+            "must not be NaN (+inf is allowed)",
         ));
     }
     Ok((0..n)

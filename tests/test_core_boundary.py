@@ -1,0 +1,137 @@
+"""uplam._core at its boundary: sizes a caller sets are bounded (an error, never an abort),
+the exception classes form one hierarchy, and values the kernels would misread are refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uplam import _core
+from uplam.mapping import MapBuilder
+from uplam.mapping.association import AssociationCounts, AugmentedPoints
+
+
+def _scene() -> _core.SimScene:
+    boxes = np.array([[5.0, 0.0, 0.5, 0.5, 0.0, 0.0, 3.0]])
+    none = np.zeros(0, np.int32)
+    return _core.SimScene(
+        boxes, np.zeros(1, np.uint8), np.zeros(1, np.int32), np.zeros(1, np.int32),
+        np.zeros((0, 5)), np.zeros(0, np.uint8), none, none,
+        np.zeros((4, 4), np.uint8), (0, 0), 1.0, 7,
+    )  # fmt: skip
+
+
+POSE = np.eye(4)
+K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 50.0], [0.0, 0.0, 1.0]])
+
+
+def test_exception_classes_share_one_base():
+    for cls in (_core.ShapeError, _core.InvalidParameterError):
+        assert issubclass(cls, _core.UplamError) and issubclass(cls, ValueError)
+    assert issubclass(_core.UplamError, ValueError)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda s: s.lidar_scan(POSE, np.zeros(2), 2**63, 0.1, 50.0),
+        lambda s: s.lidar_scan(POSE, np.zeros(1), 2**40, 0.1, 50.0),
+        lambda s: s.render_camera(POSE, K, 2**20, 2**20, 10.0),
+        lambda s: s.render_camera(POSE, K, 2**32, 2**32, 10.0),
+    ],
+)
+def test_ray_counts_are_bounded(call):
+    with pytest.raises(_core.InvalidParameterError, match="exceed the limit"):
+        call(_scene())
+
+
+def test_cast_rays_names_the_bad_argument():
+    s = _scene()
+    with pytest.raises(ValueError, match="t_max"):
+        s.cast_rays(np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]), np.array([np.nan]))
+    with pytest.raises(ValueError, match="dirs"):
+        s.cast_rays(np.zeros((1, 3)), np.array([[np.inf, 0.0, 0.0]]), np.array([1.0]))
+
+
+def test_dense_export_is_bounded_in_bytes():
+    grid = _core.PanopticGrid(0.1, 64, 254)
+    with pytest.raises(_core.InvalidParameterError, match="export limit"):
+        grid.dense("evidential", 0, 0, 1 << 15, 1 << 15, True)
+    probabilities, classes, *_ = grid.dense("evidential", 0, 0, 3, 2, True)
+    assert probabilities is not None and probabilities.shape == (2, 3, 254)
+    assert classes.shape == (2, 3)
+
+
+def test_tile_size_is_bounded():
+    with pytest.raises(_core.InvalidParameterError, match="tile_size"):
+        _core.PanopticGrid(1.0, 4096, 1)
+    _core.PanopticGrid(1.0, 1024, 1)
+
+
+def test_kld_parameters_are_checked():
+    with pytest.raises(_core.InvalidParameterError, match="z"):
+        _core.kld_required_particles(5, 0.05, float("nan"))
+    with pytest.raises(_core.InvalidParameterError, match="z"):
+        _core.kld_required_particles(5, 0.05, -100.0)
+    assert _core.kld_required_particles(5, 0.05, 0.0) > 0
+    with pytest.raises(_core.InvalidParameterError, match="max_particles"):
+        _core.kld_sample_size(np.zeros((1, 3)), np.ones(1), 0.5, 0.1, 0.05, 3.0, 1, 2**32, 1)
+
+
+def test_pose_tolerance_agrees_between_python_and_core():
+    pose = np.eye(4)
+    pose[3, 3] = 1.0 + 1e-10  # within as_pose's tolerance: accepted by both layers
+    builder = MapBuilder()
+    augmented = AugmentedPoints(
+        points=np.array([[1.0, 0.0, 0.0]], np.float32),
+        alpha=np.full((1, 4), 2.0, np.float32),
+        uncertainty=np.full(1, 0.5, np.float32),
+        instance=np.zeros(1, np.int32),
+        log_odds=np.zeros((1, 4), np.float32),
+        camera=np.zeros(1, np.int16),
+        source_index=np.zeros(1, np.int64),
+        cameras=("front",),
+        counts=AssociationCounts(),
+    )
+    report = builder.integrate_points(augmented, pose, 0.0)
+    assert report.integrated == 1
+    pose[3, 3] = 1.0 + 1e-6
+    with pytest.raises(ValueError, match="last row"):
+        builder.integrate_points(augmented, pose, 1.0)
+
+
+def test_dtype_errors_use_numpy_names():
+    with pytest.raises(_core.ShapeError, match="expected dtype float64"):
+        _core.cell_indices(np.zeros((2, 2), np.float32), 0.1)
+
+
+def _score(**changes):
+    labels = np.zeros((20, 30), np.uint8)
+    instances = np.zeros((20, 30), np.int32)
+    args = dict(
+        particles=np.array([[0.5, 0.5, 0.0]]),
+        global_labels=_core.pack_global_labels(labels, instances, 2),
+        global_instances=instances,
+        flagged=True,
+        window=(0, 0, 0.1),
+        local_xy=np.array([[0.05, 0.05], [1.0, 1.0]]),
+        local_classes=np.zeros(2, np.uint8),
+        local_uncertainty=np.zeros(2, np.float32),
+        local_instances=np.zeros(2, np.int32),
+        num_classes=2,
+        metric="miou",
+        regularizer=10.0,
+        use_uncertainty=True,
+        uncertainty_eps=1e-3,
+        use_instances=True,
+    )
+    args.update(changes)
+    return _core.score_particles(**args)
+
+
+def test_scoring_refuses_negative_uncertainty_and_ids():
+    assert _score()[0].shape == (1,)
+    with pytest.raises(_core.InvalidParameterError, match="local_uncertainty"):
+        _score(local_uncertainty=np.array([-5.0, 0.0], np.float32))
+    with pytest.raises(_core.InvalidParameterError, match="local_instances"):
+        _score(local_instances=np.array([-1, 0], np.int32))
