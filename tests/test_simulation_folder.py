@@ -244,3 +244,91 @@ def test_synthetic_dataloader_from_yaml(tmp_path):
     assert reg.open(path, name="synthetic", seed=7).seed == 7
     with pytest.raises(ValueError, match="could not guess"):
         reg.guess(path)  # a YAML file is never taken for a drive by guessing
+
+
+def _edit_meta(copy: Path, edit) -> None:
+    meta = json.loads((copy / "meta.json").read_text())
+    edit(meta)
+    (copy / "meta.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda m: m["lidar"].update(frame="vehicle"), "lidar frame 'vehicle' is not supported"),
+        (lambda m: m.update(cameras=["front", "rear"]), "differ from the calibrated cameras"),
+        (
+            lambda m: m["calibration"]["cameras"].append(m["calibration"]["cameras"][0]),
+            "'front' listed twice",
+        ),
+        (
+            lambda m: m["calibration"]["cameras"][0].update(width=640.5),
+            "width must be a whole number",
+        ),
+    ],
+)
+def test_meta_fields_that_would_be_misread_are_refused(written, tmp_path, edit, match):
+    copy = fresh_copy(written, tmp_path)
+    _edit_meta(copy, edit)
+    with pytest.raises(DriveFormatError, match=match):
+        FolderDataset(copy)
+
+
+def _rewrite_perception(copy: Path, **changes: np.ndarray) -> None:
+    path = copy / "perception" / "front" / "000001.npz"
+    with np.load(path) as npz:
+        arrays = dict(npz)
+    arrays.update(changes)
+    np.savez(path, **arrays)
+
+
+@pytest.mark.parametrize(
+    ("key", "make", "match"),
+    [
+        ("instance", lambda a: np.full(a.shape, 0.5, np.float32), "instance: expected integer"),
+        ("instance", lambda a: np.full(a.shape, 2**40, np.int64), "instance: values"),
+        ("valid", lambda a: np.full(a.shape, -1, np.int8), "valid: expected booleans"),
+        ("logits", lambda a: a.astype(np.int32), "logits: expected a float array"),
+        ("logits", lambda a: np.concatenate([a, a[..., :1]], axis=2), "5 channels"),
+    ],
+)
+def test_perception_values_are_not_cast_silently(written, tmp_path, key, make, match):
+    copy = fresh_copy(written, tmp_path)
+    with np.load(copy / "perception" / "front" / "000001.npz") as npz:
+        reference = npz["logits"][..., 0] if key != "logits" else npz["logits"]
+    _rewrite_perception(copy, **{key: make(reference)})
+    with pytest.raises(DriveFormatError, match=match):
+        FolderDataset(copy)[1]
+
+
+def test_poses_and_timestamps_errors_name_the_line(written, tmp_path):
+    copy = fresh_copy(written, tmp_path)
+    lines = (copy / "poses.txt").read_text().splitlines()
+    values = lines[1].split()
+    values[1] = repr(float(values[1]) + 1e-3)  # r12: no longer a rotation
+    (copy / "poses.txt").write_text("\n".join([lines[0], " ".join(values), *lines[2:]]) + "\n")
+    with pytest.raises(DriveFormatError, match=r"poses\.txt: line 2: .*not a rotation"):
+        FolderDataset(copy)
+    shutil.copy(written / "poses.txt", copy / "poses.txt")
+    stamps = (copy / "timestamps.txt").read_text().splitlines()
+    (copy / "timestamps.txt").write_text("\n".join([stamps[0], stamps[0], stamps[2]]) + "\n")
+    with pytest.raises(DriveFormatError, match=r"timestamps\.txt: line 2: timestamps must"):
+        FolderDataset(copy)
+
+
+def test_broken_meta_is_claimed_so_the_error_is_precise(written, tmp_path):
+    copy = fresh_copy(written, tmp_path)
+    (copy / "meta.json").write_text("{not json")
+    assert FolderDataset.detect(copy)
+    with pytest.raises(DriveFormatError, match="not valid JSON"):
+        DataloaderRegistry.default().open(copy)
+
+
+def test_missing_perception_of_one_camera_stops_mapping(written, tmp_path):
+    copy = fresh_copy(written, tmp_path)
+    (copy / "perception" / "front" / "000001.npz").unlink()
+    result = CliRunner().invoke(
+        app, ["map", str(copy), "--out", str(tmp_path / "m"), "--no-progress"]
+    )
+    assert result.exit_code != 0
+    assert "frame 1" in result.output and "no precomputed perception" in result.output

@@ -74,8 +74,8 @@ class CameraCalibration:
             return cls(
                 name=str(data["name"]),
                 intrinsics=np.asarray(data["intrinsics"], dtype=np.float64),
-                width=int(data["width"]),
-                height=int(data["height"]),
+                width=_whole_number(data["width"], "width"),
+                height=_whole_number(data["height"], "height"),
                 T_cam_lidar=np.asarray(data["T_cam_lidar"], dtype=np.float64),
             )
         except KeyError as exc:
@@ -117,7 +117,22 @@ class Calibration:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Calibration:
         cams = [CameraCalibration.from_dict(c) for c in data.get("cameras", [])]
+        names = [c.name for c in cams]
+        if len(set(names)) != len(names):
+            twice = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"calibration: camera {', '.join(map(repr, twice))} listed twice")
         return cls(
             cameras={c.name: c for c in cams},
             T_vehicle_lidar=np.asarray(data.get("T_vehicle_lidar", np.eye(4)), dtype=np.float64),
         )
+
+
+def _whole_number(value: Any, name: str) -> int:
+    """``value`` as an int, refusing fractions and non-numbers (640.5 is not a width)."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or (isinstance(value, float) and not value.is_integer())
+    ):
+        raise ValueError(f"camera calibration: {name} must be a whole number, got {value!r}")
+    return int(value)

@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 import numpy as np
 from PIL import Image
 
+from uplam._validation import as_array, as_pose
 from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
 from uplam.data import (
     Calibration,
@@ -452,14 +453,19 @@ class FolderDataset:
 
     @classmethod
     def detect(cls, path: Path) -> bool:
+        """A folder whose meta.json says this format, or a broken meta.json beside a lidar/
+        folder (claimed, so that opening it says what is wrong with the file)."""
         meta = Path(path) / "meta.json"
         if not meta.is_file():
             return False
         try:
             data = json.loads(meta.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            return False
-        return isinstance(data, dict) and data.get("format") == FORMAT_NAME
+            return (Path(path) / "lidar").is_dir()
+        if not isinstance(data, dict):
+            return (Path(path) / "lidar").is_dir()
+        declared = data.get("format")
+        return declared == FORMAT_NAME or (declared is None and (Path(path) / "lidar").is_dir())
 
     def __init__(self, path: str | Path, *, load_perception: bool = True) -> None:
         self.path = Path(path)
@@ -499,15 +505,43 @@ class FolderDataset:
             raise DriveFormatError(f"{meta_path}: num_frames must be >= 0")
         if len(self.lidar_columns) < 3 or self.lidar_columns[:3] != ("x", "y", "z"):
             raise DriveFormatError(f"{meta_path}: lidar columns must start with x, y, z")
+        lidar_frame = meta["lidar"].get("frame", "lidar")
+        if lidar_frame != "lidar":
+            raise DriveFormatError(
+                f"{meta_path}: lidar frame {lidar_frame!r} is not supported: scans are in the "
+                "LiDAR frame ('lidar'); for points already in the vehicle frame give "
+                "T_vehicle_lidar as the identity and each T_cam_lidar as camera <- vehicle"
+            )
+        listed = meta.get("cameras")
+        if listed is not None and list(listed) != list(self.calibration.camera_names):
+            raise DriveFormatError(
+                f"{meta_path}: cameras {listed!r} differ from the calibrated cameras "
+                f"{list(self.calibration.camera_names)!r}"
+            )
         self.taxonomy = _taxonomy_from_json(meta.get("taxonomy", []), meta_path)
         self.meta = meta
         self.load_perception = load_perception
         self.timestamps = _read_text_rows(self.path / "timestamps.txt", 1, self.num_frames)[:, 0]
+        steps = np.diff(self.timestamps)
+        if np.any(steps <= 0):
+            line = int(np.argmax(steps <= 0)) + 2
+            raise DriveFormatError(
+                f"{self.path / 'timestamps.txt'}: line {line}: timestamps must increase "
+                f"({self.timestamps[line - 2]!r} then {self.timestamps[line - 1]!r})"
+            )
         self._poses: np.ndarray | None = None
         if (self.path / "poses.txt").exists():
             rows = _read_text_rows(self.path / "poses.txt", 12, self.num_frames)
             poses = np.tile(np.eye(4), (self.num_frames, 1, 1))
             poses[:, :3, :] = rows.reshape(-1, 3, 4)
+            for i, pose in enumerate(poses):
+                try:
+                    as_pose(pose, "pose")
+                except ValueError as exc:
+                    raise DriveFormatError(
+                        f"{self.path / 'poses.txt'}: line {i + 1}: {exc} (R R^T must be within "
+                        "1e-5 of the identity)"
+                    ) from None
             self._poses = poses
         missing = [
             frame_name(i)
@@ -583,23 +617,29 @@ class FolderDataset:
                 raise ValueError(f"valid: expected shape {shape}, got {valid.shape}")
             if instance is not None and instance.shape != shape:
                 raise ValueError(f"instance: expected shape {shape}, got {instance.shape}")
-            inst = None if instance is None else instance.astype(np.int32)
+            inst = None if instance is None else as_array(instance, "instance", shape, np.int32)
+            mask = None if valid is None else as_array(valid, "valid", shape, np.bool_)
+            k = self.taxonomy.num_classes
+            for key in ("logits", "alpha"):
+                if key in data and data[key].dtype.kind != "f":
+                    raise ValueError(f"{key}: expected a float array, got {data[key].dtype}")
+                if key in data and data[key].ndim == 3 and data[key].shape[2] != k:
+                    raise ValueError(
+                        f"{key}: {data[key].shape[2]} channels, the drive's taxonomy has {k} "
+                        f"classes ({', '.join(self.taxonomy.names)})"
+                    )
             if "logits" in data:
                 logits = data["logits"]
                 if logits.ndim != 3 or logits.shape[:2] != shape:
                     raise ValueError(f"logits: expected shape {(*shape, 'K')}, got {logits.shape}")
-                return PerceptionImage.from_logits(
-                    logits.astype(np.float32),
-                    inst,
-                    valid=None if valid is None else valid.astype(bool),
-                )
+                logits = as_array(logits, "logits", (*shape, None), np.float32)
+                return PerceptionImage.from_logits(logits, inst, valid=mask)
             if "alpha" in data:
                 alpha = data["alpha"]
                 if alpha.ndim != 3 or alpha.shape[:2] != shape:
                     raise ValueError(f"alpha: expected shape {(*shape, 'K')}, got {alpha.shape}")
-                return PerceptionImage.from_evidence(
-                    alpha.astype(np.float32), inst, None if valid is None else valid.astype(bool)
-                )
+                alpha = as_array(alpha, "alpha", (*shape, None), np.float32)
+                return PerceptionImage.from_evidence(alpha, inst, mask)
         except ValueError as exc:
             raise DriveFormatError(f"{path}: {exc}") from exc
         raise DriveFormatError(f"{path}: needs an array 'logits' or 'alpha'")

@@ -41,6 +41,13 @@ class PrecomputedPerception:
                 f"frame {frame.index} carries no precomputed perception; choose a network with "
                 "--perception (e.g. checkpoint:PATH)"
             )
+        # A camera without perception would silently lose every point only it sees.
+        missing = [c for c in frame.calibration.camera_names if c not in frame.perception]
+        if missing:
+            raise ValueError(
+                f"frame {frame.index} has no precomputed perception of camera "
+                f"{', '.join(repr(c) for c in missing)} (every calibrated camera needs it)"
+            )
         return frame.perception
 
 
