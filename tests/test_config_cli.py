@@ -38,7 +38,7 @@ def test_yaml_round_trip(tmp_path):
     path = tmp_path / "c.yaml"
     cfg.save_yaml(path)
     assert UplamConfig.from_yaml(path) == cfg
-    assert load_config(path, ["run.seed=7"]).run.seed == 7
+    assert load_config(path, ["odometry.seed=7"]).odometry.seed == 7
 
 
 @pytest.mark.parametrize(
@@ -72,9 +72,9 @@ def test_cli_version_and_config_dump(tmp_path):
     runner = CliRunner()
     result = runner.invoke(app, ["--version"])
     assert result.exit_code == 0 and "core" in result.output
-    result = runner.invoke(app, ["config", "dump", "--set", "run.seed=3"])
+    result = runner.invoke(app, ["config", "dump", "--set", "odometry.seed=3"])
     assert result.exit_code == 0
-    assert yaml.safe_load(result.output)["run"]["seed"] == 3
+    assert yaml.safe_load(result.output)["odometry"]["seed"] == 3
     out = tmp_path / "cfg.yaml"
     assert runner.invoke(app, ["config", "dump", "--out", str(out)]).exit_code == 0
     assert UplamConfig.from_yaml(out) == UplamConfig()
@@ -91,3 +91,29 @@ def test_console_script_runs():
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("uplam ")
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("mapping.resolution_m=.inf", "finite"),
+        ("localization.seed=-1", "greater than or equal to 0"),
+        ("evaluation.seeds=[0, -2]", "greater than or equal to 0"),
+        ("localization.num_particles=true", "not a boolean"),
+    ],
+)
+def test_overrides_that_would_fail_later_are_refused(override, match):
+    with pytest.raises(ConfigError, match=match):
+        UplamConfig().with_overrides([override])
+
+
+def test_text_fields_keep_number_like_text():
+    cfg = UplamConfig().with_overrides(["simulation.camera.name=123"])
+    assert cfg.simulation.camera.name == "123"
+
+
+def test_key_given_twice_in_a_file_is_refused(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("mapping:\n  resolution_m: 0.2\nmapping:\n  resolution_m: 0.3\n")
+    with pytest.raises(ConfigError, match="given twice"):
+        load_config(path, [])

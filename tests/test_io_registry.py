@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uplam.data import Calibration, Frame
+from uplam.data import Calibration, CameraCalibration, Frame, PerceptionImage
 from uplam.data.registry import DataloaderRegistry
 from uplam.io import atomic_write, atomic_write_text, create_run_dir
 
@@ -31,6 +31,19 @@ def test_atomic_write_uses_default_file_mode(tmp_path):
     plain = tmp_path / "plain.txt"
     plain.write_text("x")
     assert os.stat(target).st_mode & 0o777 == os.stat(plain).st_mode & 0o777
+
+
+def test_atomic_write_follows_links_and_keeps_permissions(tmp_path):
+    import os
+
+    real = tmp_path / "real.txt"
+    real.write_text("old")
+    os.chmod(real, 0o600)
+    link = tmp_path / "link.txt"
+    link.symlink_to(real)
+    atomic_write_text(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"
+    assert os.stat(real).st_mode & 0o777 == 0o600
 
 
 def test_run_dir_and_latest_link(tmp_path):
@@ -104,4 +117,12 @@ def test_perception_spec_resolution():
     assert seen == {"args": {"a": "1", "b": "2"}, "device": "cuda"}
     frame = Frame(0, 0.0, np.zeros((0, 3), np.float32), Calibration())
     with pytest.raises(ValueError, match="no precomputed perception"):
+        PrecomputedPerception()(frame)
+    cams = {
+        name: CameraCalibration(name, np.diag([100.0, 100.0, 1.0]), 8, 4, np.eye(4))
+        for name in ("left", "right")
+    }
+    per = PerceptionImage.from_evidence(np.ones((4, 8, 4), np.float32))
+    frame = Frame(0, 0.0, np.zeros((0, 3), np.float32), Calibration(cams), perception={"left": per})
+    with pytest.raises(ValueError, match="no precomputed perception of camera 'right'"):
         PrecomputedPerception()(frame)

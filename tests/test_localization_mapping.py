@@ -101,6 +101,44 @@ def test_localize_a_map_written_by_uplam_map(tmp_path, monkeypatch):
     assert r.exit_code == 1 and "error" in r.output
 
 
+def test_localize_records_its_seeds_and_refuses_maps_it_cannot_use(tmp_path, monkeypatch):
+    monkeypatch.setitem(
+        registry.BUILTIN_DATALOADERS, "tiny-drive", "mapping_helpers:TinyDriveLoader"
+    )
+    data = tmp_path / "drive"
+    data.mkdir()
+    (data / "tiny-drive.marker").write_text("")
+    runner = CliRunner()
+    assert runner.invoke(app, ["map", str(data), "--out", str(tmp_path / "map")]).exit_code == 0
+    base = ["localize", str(data), "--map", str(tmp_path / "map"), "--particles", "20"]
+    r = runner.invoke(app, [*base, "--seeds", "2", "--out", str(tmp_path / "a"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    config = tmp_path / "a" / "config.yaml"
+    assert UplamConfig.from_yaml(config).evaluation.seeds == [0, 1]
+    r = runner.invoke(
+        app,
+        [*base[:4], "--config", str(config), "--out", str(tmp_path / "b"), "--no-progress"],
+    )
+    assert r.exit_code == 0, r.output
+    again = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    first = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert again["seeds"] == [0, 1]
+    assert again["over_seeds"]["mean"] == first["over_seeds"]["mean"]
+    for i in range(2):
+        a = np.load(tmp_path / "a" / f"trajectory_seed{i}.npy")
+        np.testing.assert_array_equal(a, np.load(tmp_path / "b" / f"trajectory_seed{i}.npy"))
+    # a map of other classes, and a map without cells, are refused with a reason
+    other = ["--set", "classes=[{name: road, color: [1, 2, 3]}]"]
+    r = runner.invoke(app, [*base, *other, "--out", str(tmp_path / "c"), "--no-progress"])
+    assert r.exit_code != 0 and "differ from the configuration" in r.output
+    mapping.MapBuilder().map.save(tmp_path / "empty.npz")
+    r = runner.invoke(
+        app,
+        [*base[:3], str(tmp_path / "empty.npz"), "--out", str(tmp_path / "d"), "--no-progress"],
+    )
+    assert r.exit_code != 0 and "no observed cells" in r.output
+
+
 @pytest.fixture(scope="module")
 def drive_and_map():
     simulation = pytest.importorskip(

@@ -67,6 +67,7 @@ def test_map_command_writes_everything(drive, tmp_path):
     assert cfg["mapping"]["method"] == "latest" and cfg["mapping"]["resolution_m"] == 0.2
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["landmarks"] == 1
+    assert summary["frame_range"] == {"start": 0, "stop": 4}
     pts = summary["points"]
     assert pts["non_finite"] > 0 and pts["total"] == pts["integrated"] + pts["dropped"]
     m = PanopticMap.load(out / "map.npz")

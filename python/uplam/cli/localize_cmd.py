@@ -42,8 +42,14 @@ def localize(
         typer.Option("--particles", "-n", help="Particles (localization.num_particles)."),
     ] = None,
     seeds: Annotated[
-        int, typer.Option("--seeds", "-s", min=1, help="Runs with seeds 0 .. S-1.")
-    ] = 1,
+        int | None,
+        typer.Option(
+            "--seeds",
+            "-s",
+            min=1,
+            help="Runs with seeds 0 .. S-1 (sets evaluation.seeds; default: its 0, 1, 2).",
+        ),
+    ] = None,
     config: ConfigFileOption = None,
     overrides: OverridesOption = None,
     dataloader: Annotated[
@@ -96,6 +102,8 @@ def localize(
         extra = [f"mapping.method={method}"] if method is not None else []
         if particles is not None:
             extra.append(f"localization.num_particles={particles}")
+        if seeds is not None:
+            extra.append(f"evaluation.seeds={list(range(seeds))}")
         if extra:
             cfg = cfg.with_overrides(extra)
         if ablation is not None:
@@ -115,11 +123,10 @@ def localize(
     try:
         ds = DataloaderRegistry.default().open(dataset, dataloader)
         global_map = _load_global_map(map_dir, ds, cfg)
-        per = None
-        if perception != "precomputed":
-            from uplam.perception.providers import resolve_perception
+        from uplam.perception.providers import resolve_perception
 
-            per = resolve_perception(perception)
+        # 'precomputed' too: its provider says which frame or camera lacks perception
+        per = resolve_perception(perception)
         from uplam.data.pose_sources import resolve_poses
 
         reference = (
@@ -135,7 +142,7 @@ def localize(
         localizer = Localizer(global_map, cfg, perception=per)
         runs = localizer.run(
             ds,
-            seeds=range(seeds),
+            seeds=cfg.evaluation.seeds,
             odometry=increments,
             reference_poses=reference,
             progress=progress,
@@ -230,7 +237,7 @@ def _print_metrics_table(metrics: dict[str, Any]) -> None:
 
 
 def _load_global_map(map_dir: str, dataset: Dataset, cfg: UplamConfig) -> GlobalMap:
-    from uplam.data.dataset import gt_map
+    from uplam.data.dataset import check_taxonomy, gt_map
     from uplam.localization import GlobalMap
 
     if map_dir == GROUND_TRUTH_MAP:
@@ -245,4 +252,8 @@ def _load_global_map(map_dir: str, dataset: Dataset, cfg: UplamConfig) -> Global
         raise FileNotFoundError(f"map file does not exist: {path} (run 'uplam map' first)")
     from uplam.mapping import PanopticMap
 
-    return GlobalMap.from_panoptic_map(PanopticMap.load(path), cfg.mapping.method)
+    panoptic_map = PanopticMap.load(path)
+    check_taxonomy(panoptic_map, cfg.taxonomy(), f"map {path}")
+    if panoptic_map.num_cells == 0:
+        raise ValueError(f"map {path}: has no observed cells; there is nothing to localize in")
+    return GlobalMap.from_panoptic_map(panoptic_map, cfg.mapping.method)

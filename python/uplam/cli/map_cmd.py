@@ -372,6 +372,7 @@ def map_command(
         "perception": perception,
         "poses": poses,
         "frames": builder.counters.frames,
+        "frame_range": {"start": start, "stop": end},
         "points": builder.counters.to_dict(),
         "observed_cells": panoptic_map.num_cells,
         "tiles": panoptic_map.num_tiles,
@@ -395,7 +396,8 @@ def map_command(
     typer.echo(
         f"mapped {c.frames} frames: {c.integrated} points integrated, {c.dropped} dropped "
         f"({c.association.non_finite} non-finite, {c.association.out_of_range} out of range, "
-        f"{c.association.behind_cameras + c.association.outside_images} outside images, "
+        f"{c.association.behind_cameras} behind cameras, "
+        f"{c.association.outside_images} outside images, "
         f"{c.association.void} void); {panoptic_map.num_cells} cells, "
         f"{len(panoptic_map.landmarks)} landmarks -> {run_dir}"
     )

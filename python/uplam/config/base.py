@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, TypeVar
+from types import NoneType
+from typing import Any, TypeVar, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator
 
 from uplam.io.atomic import atomic_write_text
 
@@ -28,10 +29,41 @@ def describe_validation_error(exc: ValidationError) -> str:
     return "; ".join(lines)
 
 
-class ConfigModel(BaseModel):
-    """Unknown keys are errors (a typo must not silently fall back to a default)."""
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a key given twice in one mapping (YAML would keep the
+    last one silently)."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} is given twice", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def _is_number_field(annotation: Any) -> bool:
+    """int, float, or either of them or None."""
+    numbers = ({int}, {float}, {int, NoneType}, {float, NoneType})
+    return {annotation} in numbers or set(get_args(annotation)) in numbers
+
+
+class ConfigModel(BaseModel):
+    """Unknown keys are errors (a typo must not silently fall back to a default); numbers
+    must be finite, and true / false are not numbers."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_as_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if isinstance(value, bool) and field is not None and _is_number_field(field.annotation):
+            raise ValueError("expected a number, not a boolean")
+        return value
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
@@ -43,7 +75,7 @@ class ConfigModel(BaseModel):
     def from_yaml(cls: type[ModelT], path: str | Path) -> ModelT:
         p = Path(path)
         try:
-            data = yaml.safe_load(p.read_text(encoding="utf-8"))
+            data = yaml.load(p.read_text(encoding="utf-8"), Loader=_UniqueKeyLoader)
         except FileNotFoundError:
             raise ConfigError(f"config file not found: {p}") from None
         except yaml.YAMLError as exc:
@@ -77,7 +109,10 @@ class ConfigModel(BaseModel):
             if not isinstance(node, dict) or parts[-1] not in node:
                 raise ConfigError(f"override {item!r}: unknown key {key.strip()!r}")
             try:
-                node[parts[-1]] = yaml.safe_load(raw)
+                value = yaml.safe_load(raw)
             except yaml.YAMLError as exc:
                 raise ConfigError(f"override {item!r}: value is not valid YAML ({exc})") from exc
+            if isinstance(node[parts[-1]], str) and isinstance(value, int | float | bool):
+                value = raw.strip()  # a text field: 123 or yes is the text, not a number
+            node[parts[-1]] = value
         return type(self).from_data(data, source="overrides")

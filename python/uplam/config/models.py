@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, NonNegativeInt, field_validator
 
 from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
 from uplam.config.base import ConfigModel
@@ -84,7 +84,7 @@ class LocalizationConfig(ConfigModel):
     )
     init_sigma_xy_m: float = Field(1.0, ge=0)
     init_sigma_yaw_rad: float = Field(0.05, ge=0)
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     init_mode: Literal["gaussian", "uniform"] = Field(
         "gaussian", description="around the initial pose, or uniform on the map (global)"
     )
@@ -106,7 +106,7 @@ class OdometryConfig(ConfigModel):
     """Simulated odometry (SPEC 5): each velocity gets noise with sigma = factor * |v|."""
 
     relative_sigma: float = Field(0.25, ge=0)
-    seed: int = 0
+    seed: int = Field(0, ge=0)
 
 
 class EvaluationConfig(ConfigModel):
@@ -114,14 +114,15 @@ class EvaluationConfig(ConfigModel):
 
     uece_bins: int = Field(10, ge=1, description="equal-width bins of u~ on [0, 1]")
     pq_match_iou: float = Field(0.5, gt=0, lt=1, description="instance match needs IoU > this")
-    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
+    seeds: list[NonNegativeInt] = Field(
+        default_factory=lambda: [0, 1, 2], min_length=1, description="localization seeds"
+    )
 
 
 class RunConfig(ConfigModel):
-    """Where results go and the master seed."""
+    """Where results go."""
 
     results_dir: str = "results"
-    seed: int = 0
 
 
 class UplamConfig(ConfigModel):

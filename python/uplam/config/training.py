@@ -132,7 +132,7 @@ class TrainingConfig(ConfigModel):
         description="stop after the first epoch that ends past this wall time (seconds of "
         "training and validation; loading and caching the samples excluded)",
     )
-    seed: int = 0
+    seed: int = Field(0, ge=0)
 
     @model_validator(mode="after")
     def _consistent(self) -> TrainingConfig:

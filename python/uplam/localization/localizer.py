@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from uplam._validation import as_pose
 from uplam.config.models import UplamConfig
-from uplam.data.dataset import Dataset, gt_poses
+from uplam.data.dataset import Dataset, check_taxonomy, gt_poses
 from uplam.data.frame import Frame
 from uplam.data.perception_image import PerceptionImage
 from uplam.geometry.poses import compose_se2, se2_from_se3
@@ -100,6 +100,15 @@ class Localizer:
             )
         self.global_map = global_map
         self.config = config or UplamConfig()
+        if global_map.classes_present().size == 0:
+            raise ValueError("global_map: has no cell with a class; there is nothing to match")
+        taxonomy = self.config.taxonomy()
+        if global_map.num_classes != taxonomy.num_classes:
+            raise ValueError(
+                f"global_map: {global_map.num_classes} classes, the configuration has "
+                f"{taxonomy.num_classes} ({', '.join(taxonomy.names)}); use the configuration "
+                "the map was built with (e.g. --config with its config.yaml)"
+            )
         self._local_maps = local_maps
         self._perception = perception
 
@@ -136,6 +145,7 @@ class Localizer:
         n = len(dataset)
         if n == 0:
             raise ValueError("dataset: has no frames")
+        check_taxonomy(dataset, self.config.taxonomy(), "dataset")
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seeds: need at least one seed")
