@@ -157,6 +157,19 @@ def test_bad_headers_and_arrays_raise_clear_errors(sign_map, tmp_path):
             "quantization",
         ),
         "json": (None, None, {HEADER_NAME: b"{not json"}, "not valid JSON"),
+        "bool version": ({**header, "version": True}, None, None, "invalid format version"),
+        "tile size 0": ({**header, "tile_size_cells": 0}, None, None, "tile_size_cells"),
+        "landmarks": ({**header, "landmarks": 5}, None, None, "track_radius_m"),
+        "radius": ({**header, "landmarks": {"track_radius_m": -1}}, None, None, "track_radius"),
+        "array spec": (
+            {
+                **header,
+                "arrays": {**header["arrays"], "cells/counts": {"dtype": "<f8", "shape": [1]}},
+            },
+            None,
+            None,
+            "header lists array cells/counts",
+        ),
     }
     for name, (hdr, drop, replace, match) in cases.items():
         bad = tmp_path / f"{name}.npz"
@@ -236,3 +249,59 @@ def test_ros_map_server_export(sign_map, tmp_path):
     assert np.all(strict == ROS_UNKNOWN)
     with pytest.raises(ValueError, match="overlap"):
         ros_occupancy(sign_map, free_classes=["sign"], occupied_classes=["sign"])
+
+
+def _with_arrays(path, dst, **arrays):
+    import io
+
+    replace = {}
+    for name, arr in arrays.items():
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, arr)
+        replace[f"{name}.npy"] = buf.getvalue()
+    _rewrite(path, dst, replace=replace)
+    return dst
+
+
+def test_tile_and_cell_order_and_landmark_classes_are_checked(sign_map, tmp_path):
+    path = sign_map.save(tmp_path / "m.npz")
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {name: npz[name].copy() for name in npz.files if name != HEADER_NAME}
+    offsets = arrays["tiles/offsets"]
+    first = slice(offsets[0], offsets[1])
+    assert offsets[1] - offsets[0] >= 2, "the test needs a tile with two cells"
+    swapped = {
+        f"cells/{n}": np.concatenate(
+            [arrays[f"cells/{n}"][first][::-1], arrays[f"cells/{n}"][offsets[1] :]]
+        )
+        for n in ("ix", "iy", "counts", "evidence", "log_odds", "latest_alpha",
+                  "latest_timestamp", "instances")
+    }  # fmt: skip
+    bad = _with_arrays(path, tmp_path / "cells.npz", **swapped)
+    with pytest.raises(MapFormatError, match=r"sorted by \(iy, ix\)"):
+        PanopticMap.load(bad)
+    assert len(sign_map.landmarks) > 0
+    stuff = np.zeros_like(arrays["landmarks/class_ids"])  # class 0: drivable
+    bad = _with_arrays(path, tmp_path / "lm.npz", **{"landmarks/class_ids": stuff})
+    with pytest.raises(MapFormatError, match="not a thing class"):
+        PanopticMap.load(bad)
+
+
+def test_same_map_same_bytes(sign_map, tmp_path):
+    a = sign_map.save(tmp_path / "a.npz").read_bytes()
+    b = sign_map.save(tmp_path / "b.npz").read_bytes()
+    assert a == b
+
+
+def test_from_raw_cells_refuses_lossy_values(sign_map):
+    import dataclasses
+
+    raw = sign_map.raw_cells()
+    for change in (
+        {"iy": raw.iy - 0.2},
+        {"counts": np.full(raw.counts.shape, -1)},
+        {"evidence": raw.evidence + 0.5},
+    ):
+        bad = dataclasses.replace(raw, **change)
+        with pytest.raises(ValueError, match=next(iter(change))):
+            PanopticMap.from_raw_cells(bad, sign_map.taxonomy, sign_map.resolution)

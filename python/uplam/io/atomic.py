@@ -15,16 +15,25 @@ from typing import BinaryIO
 
 @contextlib.contextmanager
 def atomic_write(path: str | Path) -> Iterator[BinaryIO]:
-    """Open a binary temporary file that replaces ``path`` when the block exits cleanly."""
+    """Open a binary temporary file that replaces ``path`` when the block exits cleanly.
+
+    As a plain ``open(path, "wb")`` would: a symbolic link is followed (the file it points to
+    is replaced, the link stays), an existing file keeps its permissions, a new one gets
+    0666 less the umask."""
     target = Path(path)
     if target.is_dir():
         raise IsADirectoryError(f"{target}: is a folder, expected a file path")
+    if target.is_symlink():
+        target = target.resolve()
     target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = target.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        mode = 0o666 & ~_current_umask()
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     tmp = Path(tmp_name)
     try:
-        # mkstemp creates 0600; give the result the mode a plain open() would have.
-        os.chmod(fd, 0o666 & ~_current_umask())
+        os.chmod(fd, mode)  # mkstemp creates 0600
         with os.fdopen(fd, "wb") as handle:
             yield handle
             handle.flush()

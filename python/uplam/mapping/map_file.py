@@ -130,7 +130,9 @@ def save_map(panoptic_map: PanopticMap, path: str | Path) -> Path:
         atomic_write(target) as handle,
         zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf,
     ):
-        zf.writestr(HEADER_NAME, json.dumps(header, indent=2))
+        # a fixed entry time (as numpy's members have), so that the same map gives the same bytes
+        entry = zipfile.ZipInfo(HEADER_NAME, date_time=(1980, 1, 1, 0, 0, 0))
+        zf.writestr(entry, json.dumps(header, indent=2), compress_type=zipfile.ZIP_DEFLATED)
         for name, arr in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.ascontiguousarray(arr), allow_pickle=False)
@@ -156,7 +158,7 @@ def read_header(path: str | Path) -> dict[str, Any]:
     if not isinstance(header, dict) or header.get("format") != MAP_FORMAT:
         raise MapFormatError(f"{p}: not a {MAP_FORMAT} file")
     version = header.get("version")
-    if not isinstance(version, int) or version < 1:
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
         raise MapFormatError(f"{p}: invalid format version {version!r}")
     if version > MAP_FORMAT_VERSION:
         raise MapFormatError(
@@ -181,7 +183,20 @@ def load_map(path: str | Path) -> PanopticMap:
     header = read_header(p)
     resolution = float(_require(header, "resolution_m", (int, float), p))
     tile_size = int(_require(header, "tile_size_cells", int, p))
+    if tile_size < 1:
+        raise MapFormatError(f"{p}: tile_size_cells must be >= 1, got {tile_size}")
     k = int(_require(header, "num_classes", int, p))
+    landmark_options = header.get("landmarks", {})
+    radius = (
+        landmark_options.get("track_radius_m", 0.5) if isinstance(landmark_options, dict) else None
+    )
+    if (
+        not isinstance(radius, int | float)
+        or isinstance(radius, bool)
+        or not np.isfinite(radius)
+        or radius <= 0
+    ):
+        raise MapFormatError(f"{p}: header field landmarks.track_radius_m must be a number > 0")
     if header.get("quantization") != quantization():
         raise MapFormatError(
             f"{p}: quantization {header.get('quantization')} differs from this uplam's "
@@ -217,6 +232,12 @@ def load_map(path: str | Path) -> PanopticMap:
         "landmarks/observations": ("<i8", (n_lm,)),
         "landmarks/centers": ("<f8", (n_lm, 3)),
     }
+    for name, (dtype, shape) in expected.items():
+        if specs.get(name) != {"dtype": dtype, "shape": list(shape)}:
+            raise MapFormatError(
+                f"{p}: header lists array {name} as {specs.get(name)!r}, expected "
+                f"{{'dtype': {dtype!r}, 'shape': {list(shape)}}}"
+            )
     arrays: dict[str, np.ndarray] = {}
     try:
         with np.load(p, allow_pickle=False) as npz:
@@ -253,9 +274,11 @@ def load_map(path: str | Path) -> PanopticMap:
             raise ValueError("landmarks/centers: disagree with point_sums / num_points")
         if n_lm and int(landmarks.class_ids.max()) >= k:
             raise ValueError("landmarks/class_ids: class id beyond the taxonomy")
-        radius = float(header.get("landmarks", {}).get("track_radius_m", 0.5))
+        stuff = [c for c in np.unique(landmarks.class_ids) if int(c) not in taxonomy.thing_ids]
+        if stuff:
+            raise ValueError(f"landmarks/class_ids: class {stuff[0]} is not a thing class")
         return PanopticMap.from_raw_cells(
-            raw, taxonomy, resolution, tile_size, landmarks, track_radius_m=radius
+            raw, taxonomy, resolution, tile_size, landmarks, track_radius_m=float(radius)
         )
     except ValueError as exc:
         raise MapFormatError(f"{p}: invalid content ({exc})") from exc
@@ -275,3 +298,10 @@ def _check_tiles(p: Path, arrays: dict[str, np.ndarray], tile_size: int, m: int)
         and np.array_equal(np.floor_divide(iy, tile_size), coords[tile_of_row, 1])
     ):
         raise MapFormatError(f"{p}: cells are not in the tiles tiles/offsets assigns them to")
+    tx, ty = coords[:, 0], coords[:, 1]
+    if np.any((ty[1:] < ty[:-1]) | ((ty[1:] == ty[:-1]) & (tx[1:] <= tx[:-1]))):
+        raise MapFormatError(f"{p}: tiles/coords are not sorted by (ty, tx) without repeats")
+    same_tile = tile_of_row[1:] == tile_of_row[:-1]
+    later = (iy[1:] > iy[:-1]) | ((iy[1:] == iy[:-1]) & (ix[1:] > ix[:-1]))
+    if np.any(same_tile & ~later):
+        raise MapFormatError(f"{p}: cells of a tile are not sorted by (iy, ix) without repeats")
