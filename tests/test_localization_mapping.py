@@ -47,16 +47,23 @@ def test_adapters_of_a_tiny_drive(tmp_path):
     assert local.instances.max() > 0  # the sign's landmark id, local to the frame
 
 
-def test_localize_a_map_written_by_uplam_map(tmp_path, monkeypatch):
+@pytest.fixture
+def mapped_tiny_drive(tmp_path, monkeypatch):
+    """A tiny drive folder and its map in tmp_path / "map", written by ``uplam map``."""
     monkeypatch.setitem(
         registry.BUILTIN_DATALOADERS, "tiny-drive", "mapping_helpers:TinyDriveLoader"
     )
     data = tmp_path / "drive"
     data.mkdir()
     (data / "tiny-drive.marker").write_text("")
-    runner = CliRunner()
-    r = runner.invoke(app, ["map", str(data), "--out", str(tmp_path / "map")])
+    r = CliRunner().invoke(app, ["map", str(data), "--out", str(tmp_path / "map")])
     assert r.exit_code == 0, r.output
+    return data
+
+
+def test_localize_a_map_written_by_uplam_map(tmp_path, mapped_tiny_drive):
+    data = mapped_tiny_drive
+    runner = CliRunner()
     out = tmp_path / "loc"
     r = runner.invoke(
         app,
@@ -101,15 +108,9 @@ def test_localize_a_map_written_by_uplam_map(tmp_path, monkeypatch):
     assert r.exit_code == 1 and "error" in r.output
 
 
-def test_localize_records_its_seeds_and_refuses_maps_it_cannot_use(tmp_path, monkeypatch):
-    monkeypatch.setitem(
-        registry.BUILTIN_DATALOADERS, "tiny-drive", "mapping_helpers:TinyDriveLoader"
-    )
-    data = tmp_path / "drive"
-    data.mkdir()
-    (data / "tiny-drive.marker").write_text("")
+def test_localize_records_its_seeds_and_refuses_maps_it_cannot_use(tmp_path, mapped_tiny_drive):
+    data = mapped_tiny_drive
     runner = CliRunner()
-    assert runner.invoke(app, ["map", str(data), "--out", str(tmp_path / "map")]).exit_code == 0
     base = ["localize", str(data), "--map", str(tmp_path / "map"), "--particles", "20"]
     r = runner.invoke(app, [*base, "--seeds", "2", "--out", str(tmp_path / "a"), "--no-progress"])
     assert r.exit_code == 0, r.output

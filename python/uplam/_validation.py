@@ -79,8 +79,12 @@ def as_pose(value: object, name: str) -> np.ndarray:
     if np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
         raise ValueError(f"{name}: last row of a rigid transform must be [0, 0, 0, 1]")
     rot = pose[:3, :3]
-    if np.abs(rot @ rot.T - np.eye(3)).max() > 1e-5 or np.linalg.det(rot) <= 0:
-        raise ValueError(f"{name}: the 3x3 block is not a rotation matrix")
+    deviation = float(np.abs(rot @ rot.T - np.eye(3)).max())
+    if deviation > 1e-5 or np.linalg.det(rot) <= 0:
+        raise ValueError(
+            f"{name}: the 3x3 block is not a rotation matrix (R R^T differs from the identity "
+            f"by {deviation:.2g}, at most 1e-5 is allowed; det R must be > 0)"
+        )
     # within the tolerance the last row is exact, as the compiled core requires
     pose[3] = [0.0, 0.0, 0.0, 1.0]
     return pose

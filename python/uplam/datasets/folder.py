@@ -538,10 +538,8 @@ class FolderDataset:
                 try:
                     as_pose(pose, "pose")
                 except ValueError as exc:
-                    raise DriveFormatError(
-                        f"{self.path / 'poses.txt'}: line {i + 1}: {exc} (R R^T must be within "
-                        "1e-5 of the identity)"
-                    ) from None
+                    where = f"{self.path / 'poses.txt'}: line {i + 1}"
+                    raise DriveFormatError(f"{where}: {exc}") from None
             self._poses = poses
         missing = [
             frame_name(i)
@@ -620,26 +618,24 @@ class FolderDataset:
             inst = None if instance is None else as_array(instance, "instance", shape, np.int32)
             mask = None if valid is None else as_array(valid, "valid", shape, np.bool_)
             k = self.taxonomy.num_classes
-            for key in ("logits", "alpha"):
-                if key in data and data[key].dtype.kind != "f":
-                    raise ValueError(f"{key}: expected a float array, got {data[key].dtype}")
-                if key in data and data[key].ndim == 3 and data[key].shape[2] != k:
+            builders = {
+                "logits": lambda a: PerceptionImage.from_logits(a, inst, valid=mask),
+                "alpha": lambda a: PerceptionImage.from_evidence(a, inst, mask),
+            }
+            for key, build in builders.items():
+                if key not in data:
+                    continue
+                arr = data[key]
+                if arr.dtype.kind != "f":
+                    raise ValueError(f"{key}: expected a float array, got {arr.dtype}")
+                if arr.ndim != 3 or arr.shape[:2] != shape:
+                    raise ValueError(f"{key}: expected shape {(*shape, 'K')}, got {arr.shape}")
+                if arr.shape[2] != k:
                     raise ValueError(
-                        f"{key}: {data[key].shape[2]} channels, the drive's taxonomy has {k} "
+                        f"{key}: {arr.shape[2]} channels, the drive's taxonomy has {k} "
                         f"classes ({', '.join(self.taxonomy.names)})"
                     )
-            if "logits" in data:
-                logits = data["logits"]
-                if logits.ndim != 3 or logits.shape[:2] != shape:
-                    raise ValueError(f"logits: expected shape {(*shape, 'K')}, got {logits.shape}")
-                logits = as_array(logits, "logits", (*shape, None), np.float32)
-                return PerceptionImage.from_logits(logits, inst, valid=mask)
-            if "alpha" in data:
-                alpha = data["alpha"]
-                if alpha.ndim != 3 or alpha.shape[:2] != shape:
-                    raise ValueError(f"alpha: expected shape {(*shape, 'K')}, got {alpha.shape}")
-                alpha = as_array(alpha, "alpha", (*shape, None), np.float32)
-                return PerceptionImage.from_evidence(alpha, inst, mask)
+                return build(as_array(arr, key, (*shape, None), np.float32))
         except ValueError as exc:
             raise DriveFormatError(f"{path}: {exc}") from exc
         raise DriveFormatError(f"{path}: needs an array 'logits' or 'alpha'")
