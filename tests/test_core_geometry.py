@@ -118,3 +118,7 @@ def test_invert_se3_and_grid_window_check_their_arguments():
         GridWindow(ix0=0, iy0=0, nx=1.5, ny=2, resolution=0.1)
     w = GridWindow(ix0=np.int64(-3), iy0=0, nx=np.int32(4), ny=2, resolution=0.1)
     assert type(w.ix0) is int and type(w.nx) is int and w.nx == 4
+    with pytest.raises(ValueError, match="exceed int64"):
+        GridWindow(ix0=-(2**63), iy0=0, nx=2**64, ny=1, resolution=0.1)
+    with pytest.raises(ValueError, match="exceed int64"):
+        GridWindow(ix0=0, iy0=2**63 - 2, nx=1, ny=2, resolution=0.1)

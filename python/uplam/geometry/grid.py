@@ -49,6 +49,12 @@ class GridWindow:
             object.__setattr__(self, name, int(value))
         if self.nx < 0 or self.ny < 0:
             raise ValueError(f"window size must be >= 0, got nx={self.nx}, ny={self.ny}")
+        # cell indices are int64 (the grid's and the map file's), the window's end included
+        low, high = -(2**63), 2**63 - 1
+        if not (low <= self.ix0 and self.ix0 + self.nx <= high):
+            raise ValueError(f"ix0, nx: cells {self.ix0} .. {self.ix0 + self.nx} exceed int64")
+        if not (low <= self.iy0 and self.iy0 + self.ny <= high):
+            raise ValueError(f"iy0, ny: cells {self.iy0} .. {self.iy0 + self.ny} exceed int64")
         if not (np.isfinite(self.resolution) and self.resolution > 0):
             raise ValueError(f"resolution: must be > 0 meters, got {self.resolution}")
 
