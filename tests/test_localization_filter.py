@@ -280,3 +280,14 @@ def test_uniform_initialization_covers_the_informative_cells():
     assert pf.particles[:, 2].min() < -3.0 and pf.particles[:, 2].max() > 3.0
     pf.initialize_uniform((0.0, 10.0, -1.0, 1.0), num_particles=500)
     assert pf.particles[:, 0].min() >= 0 and pf.particles[:, 0].max() <= 10
+
+
+def test_motion_noise_is_a_quarter_of_the_motion_plus_the_floors():
+    from uplam.config.localization import MotionNoiseConfig
+    from uplam.localization import MotionModel
+
+    assert tuple(MotionNoiseConfig().relative_sigma) == (0.25, 0.25, 0.25)  # SPEC 5
+    model = MotionModel()
+    np.testing.assert_allclose(
+        model.sigmas(np.array([2.0, -1.0, 0.4])), [0.5 + 0.02, 0.25 + 0.02, 0.1 + 0.002]
+    )

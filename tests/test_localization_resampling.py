@@ -134,6 +134,9 @@ def test_estimate_uses_the_top_fraction_by_weight():
     assert estimate_pose(parts, ties, top_fraction=0.2).used == 100
     ranked = np.r_[np.full(20, 2.0), np.full(80, 1.0)]
     assert estimate_pose(parts, ranked, top_fraction=0.2).used == 20
+    distinct = np.arange(10.0)
+    assert estimate_pose(parts[:10], distinct).used == 2  # SPEC 4's default: the best 20 %
+    assert estimate_pose(parts[:7], distinct[:7], top_fraction=0.2).used == 2  # ceil(1.4)
 
 
 def test_kld_sample_size_follows_the_spread():

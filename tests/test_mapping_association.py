@@ -89,6 +89,15 @@ def test_each_drop_reason_is_counted():
     assert associate(pts, per, calib, max_range_m=60).counts.associated == 2
 
 
+def test_boundaries_of_range_and_depth():
+    calib = Calibration({"front": camera("front")})
+    per = {"front": PerceptionImage.from_evidence(np.full((30, 40, 4), 2.0, np.float32))}
+    at_range = associate(np.array([[40.0, 0.0, 0.0]], np.float32), per, calib, max_range_m=40.0)
+    assert at_range.counts.associated == 1  # range <= max_range
+    on_plane = associate(np.array([[0.0, 5.0, 0.0]], np.float32), per, calib)
+    assert on_plane.counts.behind_cameras == 1  # depth must be > 0
+
+
 def test_empty_scan():
     rng = np.random.default_rng(0)
     calib, per = rig(rng)

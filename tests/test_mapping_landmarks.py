@@ -15,6 +15,7 @@ from uplam.mapping.landmarks import (
     LandmarkData,
     consolidate_landmarks,
     extract_instances,
+    greedy_match,
     merge_landmarks,
 )
 
@@ -90,6 +91,14 @@ def test_mad_rejection_and_minimum_points():
     (inst,) = extract_instances(aug, np.eye(4), THINGS, 1.5, 10)
     assert inst.num_points == 12 and inst.center[0] == pytest.approx(10.0)
     assert extract_instances(aug, np.eye(4), THINGS, 1.5, 13) == []
+
+
+def test_match_radius_is_inclusive_and_same_class_only():
+    here = np.zeros((1, 3))
+    at_radius = np.array([[0.5, 0.0, 0.0]])
+    assert greedy_match(here, np.array([2]), at_radius, np.array([2]), 0.5) == [(0, 0)]
+    assert greedy_match(here, np.array([2]), at_radius * 1.001, np.array([2]), 0.5) == []
+    assert greedy_match(here, np.array([2]), at_radius, np.array([3]), 0.5) == []
 
 
 @pytest.mark.parametrize("seed", range(5))
