@@ -70,6 +70,19 @@ def test_perfect_map_scores_100():
     assert d["uece"] == 0.0  # always right with u = 0
 
 
+def test_instance_cells_of_another_class_are_not_part_of_the_segment():
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    layers.classes[15:17, 5:9] = 0  # the aggregator calls 8 of the sign's 12 cells drivable
+    d = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY).to_dict()
+    # the sign segment is the 4 cells still labelled sign: IoU 4 / 12 <= 0.5, no match
+    assert d["pq"]["sign"] == 0.0 and d["rq"]["sign"] == 0.0
+    assert d["pq"]["light"] == 100.0
+    layers.classes[15:17, 5:7] = SIGN  # 8 of 12 cells: IoU 2 / 3
+    d = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY).to_dict()
+    assert d["sq"]["sign"] == pytest.approx(100 * 8 / 12) and d["rq"]["sign"] == 100.0
+
+
 def test_half_wrong_classes():
     gt = toy_ground_truth()
     layers = perfect_layers(gt)
@@ -113,6 +126,60 @@ def test_prediction_on_void_ground_truth_is_ignored_not_false_positive():
     assert pq.fp[SIGN] == 0 and np.isnan(pq.pq[SIGN])
 
 
+def _strip(columns: slice, width: int = 12, instance: int = 1) -> np.ndarray:
+    out = np.zeros((2, width), np.int32)
+    out[:, columns] = instance
+    return out
+
+
+def test_panoptic_match_needs_iou_strictly_above_one_half():
+    gt, pred = _strip(slice(0, 6)), _strip(slice(2, 8))  # IoU 8 / 16
+    pq = panoptic_quality(pred, {1: SIGN}, gt, {1: SIGN}, [SIGN])
+    assert pq.tp[SIGN] == 0 and pq.fp[SIGN] == 1 and pq.fn[SIGN] == 1
+
+
+def test_predicted_cells_on_void_are_left_out_of_the_union():
+    gt, pred = _strip(slice(0, 6)), _strip(slice(0, 9))
+    void = np.zeros(gt.shape, bool)
+    void[:, 6:] = True
+    pq = panoptic_quality(pred, {1: SIGN}, gt, {1: SIGN}, [SIGN], void=void)
+    assert pq.matches[SIGN] == [(1, 1, 1.0)]
+
+
+def test_unmatched_prediction_exactly_half_on_void_is_a_false_positive():
+    pred = _strip(slice(0, 2), width=4, instance=5)
+    void = np.zeros(pred.shape, bool)
+    void[0, :2] = True  # 2 of its 4 cells
+    pq = panoptic_quality(pred, {5: SIGN}, np.zeros_like(pred), {}, [SIGN], void=void)
+    assert pq.fp[SIGN] == 1
+
+
+def test_segment_without_a_landmark_takes_its_majority_class():
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    layers.instances[layers.instances == 1] = 9  # an id the landmark table does not know
+    layers.classes[15, 5] = LIGHT  # its first cell is light, the other 11 sign
+    table = LandmarkTable([2], [LIGHT], [[2.2, 1.6, 5.0]], [1])
+    d = evaluate_map(layers, gt.window, table, gt, PAPER_TAXONOMY).to_dict()
+    assert d["instances"]["sign"]["tp"] == 1
+
+
+def test_unknown_ground_truth_cells_are_not_evaluated():
+    gt = toy_ground_truth()
+    known = np.ones(gt.classes.shape, bool)
+    known[18:] = False
+    gt = GroundTruthMap(gt.window, gt.classes, gt.instances, known=known, landmarks=gt.landmarks)
+    layers = perfect_layers(gt)
+    layers.classes[18:] = 0  # drivable predicted where the ground truth is unknown
+    layers.counts[18:] = 1
+    layers.instances[18:, 0:4] = 7  # a sign segment only on unknown cells
+    layers.classes[18:, 0:4] = SIGN
+    d = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY).to_dict()
+    assert d["iou"]["drivable"] == 100.0 and d["iou"]["sign"] == 100.0
+    assert d["evaluated_cells"] == int((gt.classes[:18] != VOID_ID).sum())
+    assert d["instances"]["sign"] == {"tp": 1, "fp": 0, "fn": 0}
+
+
 def test_landmark_center_matching():
     gt = LandmarkTable(
         [1, 2, 3], [SIGN, SIGN, LIGHT], [[0, 0, 2], [10, 0, 2], [5, 5, 5]], [1, 1, 1]
@@ -134,6 +201,14 @@ def test_uece_perfectly_calibrated_and_over_confident():
     over = np.full(10_000, 0.05)  # claims 95 % confidence, is right half the time
     right = np.arange(10_000) % 2 == 0
     assert uece(over, right, bins=10) == pytest.approx(0.45)
+
+
+def test_uece_weights_bins_by_their_cells():
+    u = np.array([0.05, 0.05, 0.05, 0.95])
+    # bin 0: error 0 vs u 0.05; bin 9: error 0 vs u 0.95; weighted 3/4 and 1/4
+    assert uece(u, np.ones(4, bool), bins=10) == pytest.approx((3 * 0.05 + 0.95) / 4)
+    curve = calibration_curve(np.array([0.7, 0.6999]), np.array([True, True]), bins=10)
+    assert curve.counts[7] == 1 and curve.counts[6] == 1  # floor(u * bins)
 
 
 def test_uece_edges():

@@ -313,12 +313,17 @@ def _shared_note(result: DemoResult) -> str:
 def _subsets_note(details: dict[str, Any]) -> str:
     """One sentence under Table III: mIoU over the cells seen twice or more / with u~ < 0.5."""
     parts = []
-    for key, label in (("evidential", "evidential"), ("log_odds_softmax", "log-odds-softmax")):
+    labels = (
+        ("evidential", "evidential"),
+        ("log_odds_softmax", "log-odds-softmax"),
+        ("latest", "latest"),
+    )
+    for key, label in labels:
         subs = details.get("mapping_cell_subsets", {}).get(key, {})
         if not subs:
             continue
         text = " and ".join(
-            f"{_f(v['miou'])} % ({100 * v['share']:.0f} % of the cells)" for v in subs.values()
+            f"{_f(v['miou'])} % ({_f(100 * v['share'])} % of the cells)" for v in subs.values()
         )
         parts.append(f"{label} {text}")
     if not parts:

@@ -11,6 +11,7 @@ as misses. Landmark centers are matched one-to-one per class within ``center_gat
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -83,6 +84,17 @@ class MapScores:
             "center_mae_m": {names[k]: meters(self.centers[k].mae) for k in things},
             "uece": pct(self.calibration.uece),
             "uece_bins": self.calibration.num_bins,
+            "calibration_curve": {
+                "bin_edges": [round(float(e), 6) for e in self.calibration.bin_edges],
+                "counts": [int(n) for n in self.calibration.counts],
+                "mean_uncertainty": [
+                    None if np.isnan(v) else round(float(v), 6)
+                    for v in self.calibration.mean_uncertainty
+                ],
+                "accuracy": [
+                    None if np.isnan(v) else round(float(v), 6) for v in self.calibration.accuracy
+                ],
+            },
             "evaluated_cells": self.semantic.evaluated_cells,
             "instances": {
                 names[k]: {
@@ -112,6 +124,22 @@ def _class_of_segments(
         cls = cls[cls != VOID_ID]
         if cls.size:
             out[seg] = int(np.bincount(cls).argmax())
+    return out
+
+
+def _panoptic_instances(
+    instances: np.ndarray, classes: np.ndarray, class_of: Mapping[int, int]
+) -> np.ndarray:
+    """The instance layer of a panoptic map: a cell belongs to instance i only where its class
+    is i's class (Kirillov et al.: a segment is the cells of one (class, instance) pair), so a
+    landmark's cells that the aggregator labels otherwise are no part of it."""
+    out = np.asarray(instances).copy()
+    cells = out > 0
+    ids, inverse = np.unique(out[cells], return_inverse=True)
+    wanted = np.array([class_of.get(int(i), -1) for i in ids], dtype=np.int64)[inverse]
+    values = out[cells]
+    values[np.asarray(classes)[cells].astype(np.int64) != wanted] = 0
+    out[cells] = values
     return out
 
 
@@ -158,11 +186,15 @@ def evaluate_map(
         else evaluate
     )
     gt_ids = np.unique(ground_truth.instances[covered & (ground_truth.instances > 0)])
+    class_of = _class_of_segments(instances, classes, landmarks)
+    gt_class_of = _class_of_segments(
+        ground_truth.instances, ground_truth.classes, ground_truth.landmarks
+    )
     panoptic = panoptic_quality(
-        instances,
-        _class_of_segments(instances, classes, landmarks),
-        ground_truth.instances,
-        _class_of_segments(ground_truth.instances, ground_truth.classes, ground_truth.landmarks),
+        _panoptic_instances(instances, classes, class_of),
+        class_of,
+        _panoptic_instances(ground_truth.instances, ground_truth.classes, gt_class_of),
+        gt_class_of,
         taxonomy.thing_ids,
         void=~ground_truth.known,
         gt_ids=gt_ids.tolist(),
