@@ -135,3 +135,21 @@ def test_scoring_refuses_negative_uncertainty_and_ids():
         _score(local_uncertainty=np.array([-5.0, 0.0], np.float32))
     with pytest.raises(_core.InvalidParameterError, match="local_instances"):
         _score(local_instances=np.array([-1, 0], np.int32))
+
+
+def test_a_cell_with_nan_uncertainty_is_dropped_not_weighted():
+    labels = np.zeros((4, 4), np.uint8)
+    instances = np.zeros((4, 4), np.int32)
+    scores = _score(
+        global_labels=_core.pack_global_labels(labels, instances, 2),
+        global_instances=instances,
+        window=(0, 0, 0.5),
+        particles=np.array([[0.5, 0.5, 0.0]]),
+        local_xy=np.array([[0.25, 0.25], [0.75, 0.25]]),
+        local_classes=np.array([0, 1], np.uint8),
+        local_uncertainty=np.array([0.5, np.nan], np.float32),
+        regularizer=None,
+        use_instances=False,
+    )
+    _, class_score, _, compared, _ = scores
+    assert compared.tolist() == [1] and class_score.tolist() == [1.0]

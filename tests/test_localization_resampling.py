@@ -70,6 +70,31 @@ def test_stratified_and_systematic_have_lower_variance_than_multinomial():
     assert spread["stratified"] < spread["multinomial"]
 
 
+def _draws_at(cdf: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    return np.minimum(np.searchsorted(cdf, positions, "right"), cdf.size - 1)
+
+
+def test_systematic_and_stratified_follow_their_definitions():
+    w = np.random.default_rng(1).random(30)
+    cdf = np.cumsum(w / w.sum())
+    cdf[-1] = 1.0
+    u = _core.pcg64_uniform(7, 40)
+    stratified = _draws_at(cdf, (np.arange(40) + u) / 40)  # one uniform per stratum
+    np.testing.assert_array_equal(_core.resample(w, 40, "stratified", 7), stratified)
+    systematic = _draws_at(cdf, (np.arange(40) + u[0]) / 40)  # one uniform for all
+    np.testing.assert_array_equal(_core.resample(w, 40, "systematic", 7), systematic)
+
+
+def test_residual_draws_the_remainder_from_the_residual_weights():
+    # n w = (0.9, 2.1): 2 copies of particle 1 are fixed, the third draw is particle 0 with
+    # probability 0.9 (residuals 0.9 / 0.1), so particle 0 gets 0.9 copies on average
+    copies = [
+        np.count_nonzero(_core.resample(np.array([0.3, 0.7]), 3, "residual", s) == 0)
+        for s in range(400)
+    ]
+    assert np.mean(copies) == pytest.approx(0.9, abs=0.06)
+
+
 def test_bad_weights_raise():
     rng = np.random.default_rng(0)
     for bad in ([0.0, 0.0], [1.0, np.nan], [-1.0, 2.0], []):
