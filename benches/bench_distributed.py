@@ -3,7 +3,7 @@
 A fleet of D drives (the deterministic test drive of tests/distributed_helpers.py: a vehicle
 driving along +x past signs and lights, perception and poses precomputed, S LiDAR ground
 points a frame; drive d starts 3 m further along and 0.4 m to the side of drive d - 1, so the
-drives overlap) is mapped five ways in one run, and every result is checked against the first
+drives overlap) is mapped four ways in one run, and every result is checked against the first
 (cells bit for bit, the same landmark set) and the partitioned ones against each other (bit for
 bit, landmark ids included):
 
@@ -41,6 +41,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from timing import alternating_best_times
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
@@ -253,12 +255,16 @@ def main() -> None:
             b: [select_block(partials[i], b, remaps[i]) for i in idx] for b, idx in touching.items()
         }
         in_tiles = sum(count_tiles(c.raw, grid.tile_size) for v in pieces.values() for c in v)
-        t = time.perf_counter()
         merged = {b: merge_pieces(grid, b, v) for b, v in pieces.items()}
-        t_rust = time.perf_counter() - t
-        t = time.perf_counter()
         numpy_merged = {b: numpy_merge([c.raw for c in v]) for b, v in pieces.items()}
-        t_numpy = time.perf_counter() - t
+        times = alternating_best_times(
+            {
+                "rust": lambda: [merge_pieces(grid, b, v) for b, v in pieces.items()],
+                "numpy": lambda: [numpy_merge([c.raw for c in v]) for v in pieces.values()],
+            },
+            args.repeats,
+        )
+        t_rust, t_numpy = times["rust"], times["numpy"]
         for b in merged:
             assert merged[b].raw.equals(numpy_merged[b]), f"NumPy merge differs in block {b}"
         out_tiles = ref.num_tiles

@@ -11,7 +11,7 @@ import json
 
 import numpy as np
 
-from timing import best_time
+from timing import alternating_best_times, require
 from uplam.geometry import cell_indices, transform_points_se2
 
 
@@ -41,7 +41,13 @@ def main() -> None:
             lambda: np.floor(pts / 0.1).astype(np.int64),
         ),
     ]:
-        t_rust, t_numpy = best_time(rust, args.repeats), best_time(ref, args.repeats)
+        got, want = rust(), ref()
+        require(
+            np.array_equal(got, want) if got.dtype.kind == "i" else np.allclose(got, want, 0, 1e-9),
+            f"{name}: Rust and NumPy differ",
+        )
+        times = alternating_best_times({"rust": rust, "numpy": ref}, args.repeats)
+        t_rust, t_numpy = times["rust"], times["numpy"]
         results[f"{name}_points_per_s_rust"] = args.points / t_rust
         results[f"{name}_points_per_s_numpy"] = args.points / t_numpy
         results[f"{name}_ratio"] = t_numpy / t_rust

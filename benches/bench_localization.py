@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from timing import best_time
+from timing import alternating_best_times, best_time, require
 from uplam.classes import VOID_ID
 from uplam.geometry import GridWindow
 from uplam.localization import GlobalMap, LocalMap, ParticleFilter, ScoringOptions, score_particles
@@ -182,13 +182,20 @@ def main() -> None:
     rust = score_particles(particles, gmap, local, opts).log_weights
     ref = numpy_scores(particles, gmap, local)
     max_diff = float(np.max(np.abs(rust - ref)))
-    t_rust = best_time(lambda: score_particles(particles, gmap, local, opts), args.repeats)
-    t_numpy = best_time(lambda: numpy_scores(particles, gmap, local), max(1, args.repeats // 2))
+    require(max_diff <= 1e-9, f"log weights differ by {max_diff:.3g}")
     class_only = ScoringOptions(use_instances=False)
-    t_class = best_time(lambda: score_particles(particles, gmap, local, class_only), args.repeats)
+    times = alternating_best_times(
+        {
+            "rust": lambda: score_particles(particles, gmap, local, opts),
+            "numpy": lambda: numpy_scores(particles, gmap, local),
+            "class": lambda: score_particles(particles, gmap, local, class_only),
+        },
+        args.repeats,
+    )
+    t_rust, t_numpy, t_class = times["rust"], times["numpy"], times["class"]
     cpu_rust = cpu_seconds(lambda: score_particles(particles, gmap, local, opts), args.repeats)
-    cpu_numpy = cpu_seconds(lambda: numpy_scores(particles, gmap, local), max(1, args.repeats // 2))
-    threads = os.environ.get("RAYON_NUM_THREADS", str(os.cpu_count()))
+    cpu_numpy = cpu_seconds(lambda: numpy_scores(particles, gmap, local), args.repeats)
+    threads = int(os.environ.get("RAYON_NUM_THREADS", os.cpu_count() or 1))
     print(
         f"scene: {len(local)} local cells, {args.particles} particles, "
         f"global {gmap.window.nx} x {gmap.window.ny} cells, {threads} threads, "
@@ -229,7 +236,7 @@ def main() -> None:
         for p in (100, 300, 1000, 3000, 10_000):
             by_p[p] = step_ms(gmap, local, truth, p, max(2, args.repeats // (1 + p // 3000)))
         print(
-            "step ms vs particles (30k cells): "
+            f"step ms vs particles ({len(local)} cells): "
             + "  ".join(f"P={p}: {t:.2f}" for p, t in by_p.items())
         )
         by_m = {}

@@ -26,10 +26,11 @@ import os
 
 import numpy as np
 
-from timing import best_time
+from timing import best_time, require
 from uplam import UplamConfig, _core
 from uplam.geometry import se3_from_se2
 from uplam.mapping import AssociationCounts, AugmentedPoints, MapBuilder
+from uplam.mapping.quantization import EVIDENCE_FRAC_BITS
 
 K = 4
 RES = 0.1
@@ -179,6 +180,14 @@ def main() -> None:
     cells = m.cells("evidential", probabilities=False)
     flat = (cells.iy - w.iy0) * w.nx + (cells.ix - w.ix0)
     same = np.array_equal(ref.count[flat], cells.counts) and ref.count.sum() == cells.counts.sum()
+    # and the same evidence: each measurement is rounded to half a quantum at most
+    raw = m.raw_cells()
+    flat_raw = (raw.iy - w.iy0) * w.nx + (raw.ix - w.ix0)
+    ev_ref = np.stack([ref.ev[k][flat_raw] for k in range(K)], axis=1)
+    quantum = 2.0**-EVIDENCE_FRAC_BITS
+    same_evidence = bool(
+        np.all(np.abs(raw.evidence * quantum - ev_ref) <= 0.5 * quantum * raw.counts[:, None])
+    )
 
     pps_rust = n_points / t_rust
     pps_numpy = n_points / t_numpy[best_variant]
@@ -191,8 +200,10 @@ def main() -> None:
     print(f"ratio (rust / fastest numpy)       {pps_rust / pps_numpy:8.2f}")
     print(
         f"map: {m.num_cells} observed cells, {m.num_tiles} tiles, {m.memory_bytes / 1e6:.1f} MB, "
-        f"{m.bytes_per_cell:.1f} bytes per observed cell; counts equal to numpy: {same}"
+        f"{m.bytes_per_cell:.1f} bytes per observed cell; counts equal to numpy: {same}, "
+        f"evidence sums within rounding of numpy's: {same_evidence}"
     )
+    require(same and same_evidence, "the map's counts or evidence sums differ from NumPy's")
     if args.json:
         print(
             json.dumps(

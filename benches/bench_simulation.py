@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from timing import alternating_best_times, require
 from uplam.simulation import SyntheticDrive
 
 
@@ -218,18 +219,21 @@ def main() -> None:
     dirs = np.ascontiguousarray(d_cam @ pose[:3, :3].T)
     origins = np.ascontiguousarray(np.broadcast_to(pose[:3, 3], dirs.shape))
     limit = np.array([drive.config.camera.max_depth_m])
-    tr = time.perf_counter()
-    reps = 20
-    for _ in range(reps):
-        rust = drive.world.scene.cast_rays(origins, dirs, limit)["t"]
-    t_rust = (time.perf_counter() - tr) / reps
-    tn = time.perf_counter()
+    rust = drive.world.scene.cast_rays(origins, dirs, limit)["t"]
     ref = numpy_cast(arrays["boxes"], arrays["cylinders"], origins, dirs)
-    t_numpy = time.perf_counter() - tn
     ref = np.where(ref < limit[0], ref, np.inf)
     agree = float(
         np.mean(np.isclose(rust, ref, rtol=1e-9, atol=1e-9) | (np.isinf(rust) & np.isinf(ref)))
     )
+    require(agree == 1.0, f"ray hits agree for {100 * agree:.2f} % of the rays only")
+    times = alternating_best_times(
+        {
+            "rust": lambda: drive.world.scene.cast_rays(origins, dirs, limit),
+            "numpy": lambda: numpy_cast(arrays["boxes"], arrays["cylinders"], origins, dirs),
+        },
+        3,
+    )
+    t_rust, t_numpy = times["rust"], times["numpy"]
     results.update(
         rays=k,
         primitives=int(len(arrays["boxes"]) + len(arrays["cylinders"])),

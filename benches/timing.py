@@ -18,3 +18,28 @@ def best_time(fn: Callable[[], object], repeats: int, *, warm_up: bool = True) -
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
+
+
+def alternating_best_times(
+    fns: dict[str, Callable[[], object]], repeats: int, *, warm_up: bool = True
+) -> dict[str, float]:
+    """The shortest wall time of each of ``fns`` over ``repeats`` rounds, seconds. Each round
+    calls every contender once, in turn, so that load on a shared machine falls on all of them
+    alike; with ``warm_up``, one untimed call of each first."""
+    if warm_up:
+        for fn in fns.values():
+            fn()
+    best = {name: float("inf") for name in fns}
+    for _ in range(max(1, repeats)):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+def require(condition: bool, message: str) -> None:
+    """Stop the benchmark (exit status 1) when its Rust and NumPy results disagree: a speed
+    figure of a wrong result means nothing."""
+    if not condition:
+        raise SystemExit(f"parity check failed: {message}")
