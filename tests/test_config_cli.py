@@ -117,3 +117,14 @@ def test_key_given_twice_in_a_file_is_refused(tmp_path):
     path.write_text("mapping:\n  resolution_m: 0.2\nmapping:\n  resolution_m: 0.3\n")
     with pytest.raises(ConfigError, match="given twice"):
         load_config(path, [])
+
+
+def test_config_that_is_a_folder_or_binary_is_a_clear_error(tmp_path):
+    binary = tmp_path / "bin.yaml"
+    binary.write_bytes(b"\xff\xfe\x00")
+    for path, match in ((tmp_path, "is a folder"), (binary, "not a UTF-8 text file")):
+        with pytest.raises(ConfigError, match=match):
+            load_config(path, [])
+        result = CliRunner().invoke(app, ["config", "dump", "--config", str(path)])
+        assert result.exit_code == 2 and "error:" in result.output
+        assert "Traceback" not in result.output

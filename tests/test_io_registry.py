@@ -46,6 +46,19 @@ def test_atomic_write_follows_links_and_keeps_permissions(tmp_path):
     assert os.stat(real).st_mode & 0o777 == 0o600
 
 
+def test_a_failed_run_gives_its_folder_and_latest_back(tmp_path):
+    from uplam.io import discard_run_dir
+
+    first = create_run_dir(tmp_path, datetime(2026, 1, 2, 3, 4, 5))
+    (first / "map.npz").write_text("x")
+    failed = create_run_dir(tmp_path, datetime(2026, 1, 2, 3, 4, 9))
+    assert (tmp_path / "latest").resolve() == failed.resolve()
+    discard_run_dir(failed)
+    assert not failed.exists() and (tmp_path / "latest").resolve() == first.resolve()
+    discard_run_dir(first)  # not empty: kept
+    assert first.exists()
+
+
 def test_run_dir_and_latest_link(tmp_path):
     now = datetime(2026, 1, 2, 3, 4, 5)
     a = create_run_dir(tmp_path, now)

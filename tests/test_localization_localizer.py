@@ -172,7 +172,7 @@ def test_cli_writes_trajectories_errors_metrics_and_plot(tmp_path, monkeypatch):
             "--no-progress",
         ],
     )
-    assert bad.exit_code == 1 and "does not exist" in bad.output
+    assert bad.exit_code == 2 and "does not exist" in bad.output
     # without --out: results/<timestamp>/ and results/latest under run.results_dir
     monkeypatch.chdir(tmp_path)
     again = CliRunner().invoke(

@@ -337,3 +337,15 @@ def test_an_output_path_that_is_a_file_is_a_clear_error(drive, tmp_path, command
         assert f"--out: {out}: {reason}" in result.output
         assert "Traceback" not in result.output
     assert afile.read_text() == "not a folder"
+
+
+def test_refused_runs_leave_no_run_folder_and_keep_latest(drive, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ok = CliRunner().invoke(app, ["map", str(drive), "--no-progress"])
+    assert ok.exit_code == 0, ok.output
+    before = (tmp_path / "results" / "latest").resolve()
+    for args in (["--start", "10"], ["--start", "3", "--stop", "2"], ["--poses", "file:nope.txt"]):
+        bad = CliRunner().invoke(app, ["map", str(drive), *args, "--no-progress"])
+        assert bad.exit_code == 2 and "error:" in bad.output, bad.output
+        assert (tmp_path / "results" / "latest").resolve() == before
+    assert len([p for p in (tmp_path / "results").iterdir() if not p.is_symlink()]) == 1

@@ -321,7 +321,7 @@ def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
     assert "trained 2 epochs" in res.output, res.output
     runs = sorted(p.name for p in (tmp_path / "r").iterdir())
     res = runner.invoke(app, [*args, "--resume", str(tmp_path / "nope.safetensors")])
-    assert res.exit_code == 1 and "--resume: checkpoint not found" in res.output
+    assert res.exit_code == 2 and "--resume: checkpoint not found" in res.output
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == runs  # no empty run folder
     res = runner.invoke(
         app,
@@ -346,7 +346,7 @@ def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
     res = runner.invoke(app, ["train", "--data", str(data), "--format", "coco", "--out", "x"])
     assert res.exit_code == 2 and "expected one of" in res.output
     res = runner.invoke(app, [*args[:2], str(tmp_path / "none"), *args[3:], "--no-progress"])
-    assert res.exit_code == 1 and "not found" in res.output
+    assert res.exit_code == 2 and "not found" in res.output
     (tmp_path / "bad.safetensors").write_bytes(b"junk")
     res = runner.invoke(
         app,
@@ -359,7 +359,8 @@ def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
             str(tmp_path / "j"),
         ],
     )
-    assert res.exit_code == 1 and "safetensors" in res.output
+    assert res.exit_code == 2 and "safetensors" in res.output
+    assert not (tmp_path / "j").exists()  # no run folder for a run that never started
 
 
 def test_mapping_runs_on_the_network_perception(tmp_path):

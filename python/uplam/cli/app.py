@@ -46,6 +46,14 @@ def _version_callback(value: bool) -> None:
             err=True,
         )
         raise typer.Exit(code=1) from None
+    if _core.__version__ != __version__:
+        typer.echo(
+            f"uplam {__version__}: the compiled extension {_core.__file__} is version "
+            f"{_core.__version__}, built from another source; reinstall the package "
+            "(pip install -e . in a source tree).",
+            err=True,
+        )
+        raise typer.Exit(code=1)
     typer.echo(f"uplam {__version__} (core {_core.__version__}, extension {_core.__file__})")
     raise typer.Exit()
 

@@ -33,6 +33,7 @@ def dump(
         try:
             cfg.save_yaml(out)
         except OSError as exc:
-            typer.echo(f"error: --out: {exc}", err=True)
+            where = exc.filename or out
+            typer.echo(f"error: --out: {where}: {exc.strerror or exc}", err=True)
             raise typer.Exit(code=2) from None
         typer.echo(f"wrote {out}")

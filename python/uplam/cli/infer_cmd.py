@@ -62,7 +62,7 @@ def infer(
         raise typer.Exit(code=2) from None
     from tqdm.auto import tqdm
 
-    from uplam.io import atomic_write_text, create_run_dir
+    from uplam.io import OutputFolderError, atomic_write_text, create_run_dir, discard_run_dir
     from uplam.perception.inference import EvidentialSegmenter
     from uplam.perception.mapillary import read_rgb
     from uplam.perception.prediction_io import save_prediction
@@ -70,10 +70,13 @@ def infer(
     try:
         files = expand_images(images)
         segmenter = EvidentialSegmenter.from_checkpoint(checkpoint, device)
+        run_dir = create_run_dir(out)
+    except OutputFolderError as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
+        raise typer.Exit(code=2) from None
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=1) from None
-    run_dir = create_run_dir(out)
+        raise typer.Exit(code=2) from None
     stems = unique_stems(files)
     index = []
     try:
@@ -87,6 +90,7 @@ def infer(
                 )
                 index.append({"image": str(files[i]), "outputs": [p.name for p in written]})
     except (FileNotFoundError, ValueError) as exc:
+        discard_run_dir(run_dir)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
     atomic_write_text(

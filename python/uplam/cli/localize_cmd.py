@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import numpy as np
 import typer
 
-from uplam.cli.options import ConfigFileOption, OverridesOption
+from uplam.cli.options import ConfigFileOption, DeviceOption, OverridesOption, error_text
 from uplam.config import ConfigError, load_config
 
 if TYPE_CHECKING:
@@ -58,6 +58,7 @@ def localize(
     perception: Annotated[
         str, typer.Option("--perception", help="Perception spec for the local maps.")
     ] = "precomputed",
+    device: DeviceOption = "cpu",
     method: Annotated[
         str | None,
         typer.Option("--method", help="Map aggregation for both maps (mapping.method)."),
@@ -90,7 +91,12 @@ def localize(
     metrics.json and an error plot."""
     from uplam.data.registry import DataloaderRegistry
     from uplam.io.atomic import atomic_write_text
-    from uplam.io.results import OutputFolderError, create_run_dir, prepare_output_dir
+    from uplam.io.results import (
+        OutputFolderError,
+        check_output_dir,
+        create_run_dir,
+        prepare_output_dir,
+    )
     from uplam.localization import Localizer, aggregate_over_seeds
     from uplam.localization.ablations import ablation_config
     from uplam.localization.plots import plot_errors
@@ -115,7 +121,7 @@ def localize(
         raise typer.Exit(code=2) from None
     if out is not None:
         try:
-            prepare_output_dir(out)  # before the runs, so that a bad --out costs nothing
+            check_output_dir(out)  # before the runs, so that a bad --out costs nothing
         except OutputFolderError as exc:
             typer.echo(f"error: --out: {exc}", err=True)
             raise typer.Exit(code=2) from None
@@ -126,7 +132,7 @@ def localize(
         from uplam.perception.providers import resolve_perception
 
         # 'precomputed' too: its provider says which frame or camera lacks perception
-        per = resolve_perception(perception)
+        per = resolve_perception(perception, device)
         from uplam.data.pose_sources import resolve_poses
 
         reference = (
@@ -140,6 +146,10 @@ def localize(
 
             increments = planar_increments(resolve_poses(odometry, ds, None, progress=progress))
         localizer = Localizer(global_map, cfg, perception=per)
+    except (FileNotFoundError, KeyError, ValueError, ImportError) as exc:
+        typer.echo(f"error: {error_text(exc)}", err=True)
+        raise typer.Exit(code=2) from None
+    try:
         runs = localizer.run(
             ds,
             seeds=cfg.evaluation.seeds,
@@ -148,10 +158,15 @@ def localize(
             progress=progress,
         )
     except (FileNotFoundError, KeyError, ValueError, ImportError) as exc:
-        typer.echo(f"error: {exc}", err=True)
+        typer.echo(f"error: {error_text(exc)}", err=True)
         raise typer.Exit(code=1) from None
 
-    run_dir = Path(out) if out is not None else create_run_dir(cfg.run.results_dir)
+    try:
+        root = cfg.run.results_dir
+        run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
+    except OutputFolderError as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
+        raise typer.Exit(code=2) from None
     cfg.save_yaml(run_dir / "config.yaml")
     per_seed = {}
     for run in runs:

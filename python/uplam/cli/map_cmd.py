@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from uplam.cli.options import ConfigFileOption, OverridesOption
+from uplam.cli.options import ConfigFileOption, OverridesOption, error_text
 
 METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax or latest."
 # Images of larger windows (e.g. a drive across a city at 0.1 m) are skipped with a warning;
@@ -20,16 +20,18 @@ IMAGE_MAX_CELLS = 1 << 28
 
 
 def _evaluate_against_ground_truth(
-    panoptic_map: Any, ground_truth: Any, cfg: Any
+    panoptic_map: Any, ground_truth: Any, cfg: Any, progress: bool = True
 ) -> dict[str, dict[str, Any]]:
     """Mapping metrics (SPEC 5, as in the demo's Table III) of every aggregator of the map
     against the drive's ground-truth BEV map; keys as in the demo's ``metrics.json``
     (``evidential``, ``log_odds_softmax``, ``latest``), percent and meters."""
+    from tqdm import tqdm
+
     from uplam.evaluation import evaluate_map_with_config
     from uplam.mapping.panoptic_map import METHODS
 
     scores = {}
-    for method in METHODS:
+    for method in tqdm(METHODS, desc="scoring", unit="map", disable=not progress):
         layers = panoptic_map.layers(method, probabilities=False)
         result = evaluate_map_with_config(
             layers, layers.window, panoptic_map.landmarks, ground_truth, cfg
@@ -89,9 +91,10 @@ def _print_scores_table(scores: dict[str, dict[str, Any]], cfg: Any) -> None:
     console.print(table)
 
 
-def _fail(message: str) -> typer.Exit:
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    """An ``error:`` line; exit status 2 for refused input, 1 for a run that failed part-way."""
     typer.echo(f"error: {message}", err=True)
-    return typer.Exit(code=2)
+    return typer.Exit(code=code)
 
 
 def _landmarks_csv(panoptic_map: Any) -> str:
@@ -261,7 +264,13 @@ def map_command(
     from uplam.data.dataset import check_taxonomy, gt_map, gt_poses
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
-    from uplam.io import OutputFolderError, atomic_write_text, create_run_dir, prepare_output_dir
+    from uplam.io import (
+        OutputFolderError,
+        atomic_write_text,
+        create_run_dir,
+        discard_run_dir,
+        prepare_output_dir,
+    )
     from uplam.mapping import MapBuilder
     from uplam.perception.providers import resolve_perception
 
@@ -274,27 +283,33 @@ def map_command(
     if len(datasets) > 1 or scheduler is not None or store is not None:
         from uplam.distributed.cli import fleet_map
 
+        created = out is None or not Path(out).exists()
         try:
             fleet_dir = (
                 prepare_output_dir(out) if out is not None else create_run_dir(cfg.run.results_dir)
             )
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
-        fleet_map(
-            datasets,
-            run_dir=fleet_dir,
-            cfg=cfg,
-            dataloader=dataloader,
-            perception=perception,
-            poses=poses,
-            device=device,
-            start=start,
-            stop=stop,
-            scheduler=scheduler,
-            workers=workers,
-            store=store,
-            progress=progress,
-        )
+        try:
+            fleet_map(
+                datasets,
+                run_dir=fleet_dir,
+                cfg=cfg,
+                dataloader=dataloader,
+                perception=perception,
+                poses=poses,
+                device=device,
+                start=start,
+                stop=stop,
+                scheduler=scheduler,
+                workers=workers,
+                store=store,
+                progress=progress,
+            )
+        except typer.Exit as exc:
+            if exc.exit_code and created:
+                discard_run_dir(fleet_dir)
+            raise
         return
     if workers is not None:
         raise _fail("--workers needs --scheduler (local or a scheduler address)")
@@ -310,24 +325,30 @@ def map_command(
             provider(ds[start])
         # a corrupt ground truth fails here, not after the map is built and written
         gt = gt_map(ds)
+        end = len(ds) if stop is None else min(stop, len(ds))
+        if start >= end:
+            raise ValueError(
+                f"--start {start} / --stop {stop}: no frames to map ({dataset} has {len(ds)})"
+            )
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
-        raise _fail(str(exc).strip("'\"")) from None
+        raise _fail(error_text(exc)) from None
 
+    created = out is None or not Path(out).exists()
+    root = cfg.run.results_dir
     try:
-        run_dir = prepare_output_dir(out) if out is not None else None
+        run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
     except OutputFolderError as exc:
         raise _fail(f"--out: {exc}") from None
-    if run_dir is None:
-        run_dir = create_run_dir(cfg.run.results_dir)
     try:
         if kind == "dataset" and gt_poses(ds) is None:
             pose_table = None  # each frame's own pose, read while mapping
         else:
             pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
     except (ValueError, FileNotFoundError, ImportError) as exc:
-        raise _fail(str(exc)) from None
+        if created:
+            discard_run_dir(run_dir)
+        raise _fail(error_text(exc)) from None
 
-    end = len(ds) if stop is None else min(stop, len(ds))
     builder = MapBuilder(cfg)
     t0 = time.perf_counter()
     bar = tqdm(
@@ -346,7 +367,9 @@ def map_command(
             bar.set_postfix(points=report.integrated, cells=builder.num_cells, refresh=False)
     except ValueError as exc:
         bar.close()
-        raise _fail(f"{dataset}: frame {i}: {exc}") from None
+        if created:
+            discard_run_dir(run_dir)
+        raise _fail(f"{dataset}: frame {i}: {exc}", code=1) from None
     bar.close()
     elapsed = time.perf_counter() - t0
 
@@ -359,7 +382,7 @@ def map_command(
     scores = None
     unscored = _why_not_scored(panoptic_map, gt)
     if gt is not None and unscored is None:
-        scores = _evaluate_against_ground_truth(panoptic_map, gt, cfg)
+        scores = _evaluate_against_ground_truth(panoptic_map, gt, cfg, progress)
         files["metrics"] = run_dir / "metrics.json"
         atomic_write_text(files["metrics"], json.dumps({"mapping": scores}, indent=2) + "\n")
     else:

@@ -20,3 +20,15 @@ OverridesOption = Annotated[
     ),
 ]
 """``--set section.key=value``, repeatable, applied after ``--config``."""
+
+DeviceOption = Annotated[
+    str, typer.Option("--device", help="Device for network perception (cpu, cuda).")
+]
+"""``--device cpu|cuda`` for the perception network of ``--perception checkpoint:...``."""
+
+
+def error_text(exc: BaseException) -> str:
+    """The message of ``exc`` for an ``error:`` line (a KeyError's str() adds quotes)."""
+    if isinstance(exc, KeyError) and exc.args:
+        return str(exc.args[0])
+    return str(exc)

@@ -54,6 +54,7 @@ def simulate(
     """
     from tqdm import tqdm
 
+    from uplam.datasets.folder import check_drive_folder
     from uplam.simulation import SyntheticDrive
     from uplam.simulation.export import write_synthetic_drive
 
@@ -69,6 +70,11 @@ def simulate(
         cfg = cfg.with_overrides([f"{k}={v}" for k, v in updates.items()])
     except ConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    try:
+        check_drive_folder(out, overwrite=overwrite)  # before the town is generated
+    except (FileExistsError, OSError) as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=2) from None
     t0 = time.perf_counter()
     try:

@@ -61,7 +61,8 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
     _needs_torch()
-    from uplam.io import create_run_dir
+    from uplam.io import OutputFolderError, create_run_dir, discard_run_dir
+    from uplam.perception.inference import resolve_device
     from uplam.perception.training import FORMATS, open_training_source
     from uplam.perception.training import train as run_training
 
@@ -81,12 +82,21 @@ def train(
                 raise FileNotFoundError(f"--resume: checkpoint not found: {resume}")
             # resolved before the new run folder moves OUT/latest away from the resumed run
             resume = resume.resolve()
+        resolve_device(device)  # a bad or missing device fails before the run folder
         run_dir = create_run_dir(out)
-        typer.echo(f"run folder: {run_dir}")
+    except OutputFolderError as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    except (FileNotFoundError, ValueError, RuntimeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    typer.echo(f"run folder: {run_dir}")
+    try:
         result = run_training(
             cfg, source, run_dir, val_source=val, device=device, resume=resume, progress=progress
         )
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
+        discard_run_dir(run_dir)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
     last = result.history[-1] if result.history else {}

@@ -226,10 +226,9 @@ def write_meta(
     atomic_write_text(folder / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 
-def prepare_drive_folder(out: str | Path, *, overwrite: bool = False) -> Path:
-    """Create ``out`` for a new drive: it must be absent or empty; with ``overwrite`` an
-    existing uplam drive there is removed first (its meta.json before anything else, so an
-    interrupted rewrite never looks like a finished drive). Returns the folder."""
+def check_drive_folder(out: str | Path, *, overwrite: bool = False) -> bool:
+    """Raise FileExistsError unless ``out`` can take a new drive: absent, empty, or (with
+    ``overwrite``) an uplam drive. Returns whether a drive is there to be replaced."""
     folder = Path(out)
     if folder.exists() and not folder.is_dir():
         raise FileExistsError(f"{folder}: exists and is not a folder")
@@ -237,11 +236,21 @@ def prepare_drive_folder(out: str | Path, *, overwrite: bool = False) -> Path:
         is_drive = FolderDataset.detect(folder)
         if not (overwrite and is_drive):
             hint = (
-                " (pass overwrite=True / --overwrite to replace this drive)"
+                " (an uplam drive: overwrite=True, or --overwrite on the command line, replaces it)"
                 if is_drive
                 else " and not an uplam drive"
             )
             raise FileExistsError(f"{folder}: not empty{hint}")
+        return True
+    return False
+
+
+def prepare_drive_folder(out: str | Path, *, overwrite: bool = False) -> Path:
+    """Create ``out`` for a new drive: it must be absent or empty; with ``overwrite`` an
+    existing uplam drive there is removed first (its meta.json before anything else, so an
+    interrupted rewrite never looks like a finished drive). Returns the folder."""
+    folder = Path(out)
+    if check_drive_folder(folder, overwrite=overwrite):
         _remove_drive(folder)
     folder.mkdir(parents=True, exist_ok=True)
     return folder

@@ -1,13 +1,21 @@
 """Atomic file writes and run folders."""
 
 from uplam.io.atomic import atomic_write, atomic_write_bytes, atomic_write_text
-from uplam.io.results import OutputFolderError, create_run_dir, prepare_output_dir
+from uplam.io.results import (
+    OutputFolderError,
+    check_output_dir,
+    create_run_dir,
+    discard_run_dir,
+    prepare_output_dir,
+)
 
 __all__ = [
     "OutputFolderError",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_text",
+    "check_output_dir",
     "create_run_dir",
+    "discard_run_dir",
     "prepare_output_dir",
 ]

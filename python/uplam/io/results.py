@@ -26,11 +26,61 @@ def prepare_output_dir(path: str | Path) -> Path:
     return folder
 
 
+def check_output_dir(path: str | Path) -> Path:
+    """Check, without creating anything, that ``path`` is a folder or can be created as one;
+    raises :class:`OutputFolderError` naming it otherwise (checked before a long run)."""
+    folder = Path(path)
+    if folder.exists():
+        if not folder.is_dir():
+            raise OutputFolderError(f"{folder}: exists and is not a folder")
+        return folder
+    parent = folder.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputFolderError(f"{folder}: cannot create this folder ({parent} is not a folder)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputFolderError(f"{folder}: cannot create this folder (no permission in {parent})")
+    return folder
+
+
+def discard_run_dir(run: Path) -> None:
+    """Undo :func:`create_run_dir` for a command that failed before writing anything: remove
+    the empty folder and point ``latest`` back at the newest remaining run (or remove it)."""
+    if not run.is_dir() or any(run.iterdir()):
+        return
+    run.rmdir()
+    root, link = run.parent, run.parent / "latest"
+    if not link.is_symlink() or os.readlink(link) != run.name:
+        return
+    runs = {
+        key: d
+        for d in root.iterdir()
+        if d.is_dir() and not d.is_symlink() and (key := _run_key(d.name)) is not None
+    }
+    if runs:
+        update_latest_link(root, runs[max(runs)])
+    else:
+        link.unlink()
+
+
+def _run_key(name: str) -> tuple[str, int] | None:
+    """(timestamp, clash suffix) of a run folder name, None for other names."""
+    stamp, sep, rest = name[:19], name[19:20], name[20:]
+    try:
+        datetime.strptime(stamp, "%Y-%m-%d_%H-%M-%S")
+    except ValueError:
+        return None
+    if not sep:
+        return (stamp, 0)
+    return (stamp, int(rest)) if sep == "_" and rest.isdigit() else None
+
+
 def create_run_dir(root: str | Path = "results", now: datetime | None = None) -> Path:
     """Create ``root/<YYYY-MM-DD_HH-MM-SS>`` (suffixed ``_1``, ``_2`` on a clash) and point
-    ``root/latest`` at it. Returns the new folder."""
-    base = Path(root)
-    base.mkdir(parents=True, exist_ok=True)
+    ``root/latest`` at it. Returns the new folder; raises :class:`OutputFolderError` when
+    ``root`` cannot be a folder."""
+    base = prepare_output_dir(root)
     stamp = (now or datetime.now()).strftime("%Y-%m-%d_%H-%M-%S")
     run = base / stamp
     n = 0
