@@ -13,6 +13,8 @@ from typing import Annotated
 
 import typer
 
+from uplam.cli.options import refused
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
@@ -62,7 +64,7 @@ def infer(
         raise typer.Exit(code=2) from None
     from tqdm.auto import tqdm
 
-    from uplam.io import OutputFolderError, atomic_write_text, create_run_dir, discard_run_dir
+    from uplam.io import atomic_write_text, create_run_dir, discard_run_dir
     from uplam.perception.inference import EvidentialSegmenter
     from uplam.perception.mapillary import read_rgb
     from uplam.perception.prediction_io import save_prediction
@@ -71,12 +73,8 @@ def infer(
         files = expand_images(images)
         segmenter = EvidentialSegmenter.from_checkpoint(checkpoint, device)
         run_dir = create_run_dir(out)
-    except OutputFolderError as exc:
-        typer.echo(f"error: --out: {exc}", err=True)
-        raise typer.Exit(code=2) from None
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=2) from None
+        raise refused(exc) from None
     stems = unique_stems(files)
     index = []
     try:

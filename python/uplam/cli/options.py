@@ -32,3 +32,13 @@ def error_text(exc: BaseException) -> str:
     if isinstance(exc, KeyError) and exc.args:
         return str(exc.args[0])
     return str(exc)
+
+
+def refused(exc: BaseException) -> typer.Exit:
+    """Print ``exc`` as the ``error:`` line of input a command refuses before the work and
+    return the exit (status 2) to raise; an unusable output folder is named as ``--out``."""
+    from uplam.io import OutputFolderError
+
+    prefix = "--out: " if isinstance(exc, OutputFolderError) else ""
+    typer.echo(f"error: {prefix}{error_text(exc)}", err=True)
+    return typer.Exit(code=2)

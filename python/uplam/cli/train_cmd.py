@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from uplam.cli.options import ConfigFileOption, OverridesOption
+from uplam.cli.options import ConfigFileOption, OverridesOption, refused
 from uplam.config import ConfigError, load_config
 
 
@@ -61,7 +61,7 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
     _needs_torch()
-    from uplam.io import OutputFolderError, create_run_dir, discard_run_dir
+    from uplam.io import create_run_dir, discard_run_dir
     from uplam.perception.inference import resolve_device
     from uplam.perception.training import FORMATS, open_training_source
     from uplam.perception.training import train as run_training
@@ -84,12 +84,8 @@ def train(
             resume = resume.resolve()
         resolve_device(device)  # a bad or missing device fails before the run folder
         run_dir = create_run_dir(out)
-    except OutputFolderError as exc:
-        typer.echo(f"error: --out: {exc}", err=True)
-        raise typer.Exit(code=2) from None
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=2) from None
+        raise refused(exc) from None
     typer.echo(f"run folder: {run_dir}")
     try:
         result = run_training(
