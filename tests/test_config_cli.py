@@ -100,6 +100,8 @@ def test_console_script_runs():
         ("localization.seed=-1", "greater than or equal to 0"),
         ("evaluation.seeds=[0, -2]", "greater than or equal to 0"),
         ("localization.num_particles=true", "not a boolean"),
+        ("evaluation.seeds=[true, 2]", "not booleans"),
+        ("localization.init_offset=[true, 0, 0]", "not booleans"),
     ],
 )
 def test_overrides_that_would_fail_later_are_refused(override, match):

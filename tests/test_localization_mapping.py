@@ -131,7 +131,7 @@ def test_localize_records_its_seeds_and_refuses_maps_it_cannot_use(tmp_path, map
     # a map of other classes, and a map without cells, are refused with a reason
     other = ["--set", "classes=[{name: road, color: [1, 2, 3]}]"]
     r = runner.invoke(app, [*base, *other, "--out", str(tmp_path / "c"), "--no-progress"])
-    assert r.exit_code != 0 and "differ from the configuration" in r.output
+    assert r.exit_code == 2 and "differ from the configuration" in r.output
     assert not (tmp_path / "c").exists()  # refused before the run: no empty output folder
     mapping.MapBuilder().map.save(tmp_path / "empty.npz")
     r = runner.invoke(

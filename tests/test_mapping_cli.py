@@ -349,3 +349,10 @@ def test_refused_runs_leave_no_run_folder_and_keep_latest(drive, tmp_path, monke
         assert bad.exit_code == 2 and "error:" in bad.output, bad.output
         assert (tmp_path / "results" / "latest").resolve() == before
     assert len([p for p in (tmp_path / "results").iterdir() if not p.is_symlink()]) == 1
+    nested = tmp_path / "new" / "a" / "b"
+    bad = CliRunner().invoke(
+        app, ["map", str(drive), "--poses", "file:nope.txt", "--out", str(nested)]
+    )
+    assert bad.exit_code == 2 and not (tmp_path / "new").exists()  # its new parents too
+    bad = CliRunner().invoke(app, ["map", str(drive), "--device", "gpu", "--no-progress"])
+    assert bad.exit_code == 2 and "--device" in bad.output

@@ -49,13 +49,12 @@ def demo(
     except (ConfigError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    root = cfg.run.results_dir
     try:
-        run_dir = prepare_output_dir(out) if out is not None else None
+        run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
     except OutputFolderError as exc:
         typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=2) from None
-    if run_dir is None:
-        run_dir = create_run_dir(cfg.run.results_dir)
     start = time.perf_counter()
     result = run_demo(cfg, progress=progress)
     result.timings["total_s"] = round(time.perf_counter() - start, 3)

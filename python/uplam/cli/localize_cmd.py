@@ -10,7 +10,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 import numpy as np
 import typer
 
-from uplam.cli.options import ConfigFileOption, DeviceOption, OverridesOption, error_text
+from uplam.cli.options import (
+    ConfigFileOption,
+    DeviceOption,
+    OverridesOption,
+    check_device_name,
+    error_text,
+)
 from uplam.config import ConfigError, load_config
 
 if TYPE_CHECKING:
@@ -89,6 +95,7 @@ def localize(
 
     Writes per run folder the trajectory (TUM, KITTI, .npy), per-frame errors (CSV),
     metrics.json and an error plot."""
+    from uplam.data.dataset import check_taxonomy
     from uplam.data.registry import DataloaderRegistry
     from uplam.io.atomic import atomic_write_text
     from uplam.io.results import (
@@ -127,7 +134,9 @@ def localize(
             raise typer.Exit(code=2) from None
 
     try:
+        check_device_name(device)
         ds = DataloaderRegistry.default().open(dataset, dataloader)
+        check_taxonomy(ds, cfg.taxonomy(), str(dataset))
         global_map = _load_global_map(map_dir, ds, cfg)
         from uplam.perception.providers import resolve_perception
 

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from uplam.cli.options import ConfigFileOption, OverridesOption, error_text
+from uplam.cli.options import ConfigFileOption, OverridesOption, check_device_name, error_text
 
 METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax or latest."
 # Images of larger windows (e.g. a drive across a city at 0.1 m) are skipped with a warning;
@@ -269,6 +269,7 @@ def map_command(
         atomic_write_text,
         create_run_dir,
         discard_run_dir,
+        first_missing_folder,
         prepare_output_dir,
     )
     from uplam.mapping import MapBuilder
@@ -283,7 +284,8 @@ def map_command(
     if len(datasets) > 1 or scheduler is not None or store is not None:
         from uplam.distributed.cli import fleet_map
 
-        created = out is None or not Path(out).exists()
+        new_top = first_missing_folder(out) if out is not None else None
+        created = out is None or new_top is not None
         try:
             fleet_dir = (
                 prepare_output_dir(out) if out is not None else create_run_dir(cfg.run.results_dir)
@@ -308,13 +310,14 @@ def map_command(
             )
         except typer.Exit as exc:
             if exc.exit_code and created:
-                discard_run_dir(fleet_dir)
+                discard_run_dir(fleet_dir, up_to=new_top)
             raise
         return
     if workers is not None:
         raise _fail("--workers needs --scheduler (local or a scheduler address)")
     dataset = datasets[0]
     try:
+        check_device_name(device)
         ds = DataloaderRegistry.default().open(dataset, name=dataloader)
         check_taxonomy(ds, cfg.taxonomy(), str(dataset))
         provider = resolve_perception(perception, device)
@@ -333,7 +336,8 @@ def map_command(
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(error_text(exc)) from None
 
-    created = out is None or not Path(out).exists()
+    new_top = first_missing_folder(out) if out is not None else None
+    created = out is None or new_top is not None
     root = cfg.run.results_dir
     try:
         run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
@@ -346,7 +350,7 @@ def map_command(
             pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
     except (ValueError, FileNotFoundError, ImportError) as exc:
         if created:
-            discard_run_dir(run_dir)
+            discard_run_dir(run_dir, up_to=new_top)
         raise _fail(error_text(exc)) from None
 
     builder = MapBuilder(cfg)
@@ -368,8 +372,9 @@ def map_command(
     except ValueError as exc:
         bar.close()
         if created:
-            discard_run_dir(run_dir)
-        raise _fail(f"{dataset}: frame {i}: {exc}", code=1) from None
+            discard_run_dir(run_dir, up_to=new_top)
+        text = str(exc) if str(exc).startswith(f"frame {i}") else f"frame {i}: {exc}"
+        raise _fail(f"{dataset}: {text}", code=1) from None
     bar.close()
     elapsed = time.perf_counter() - t0
 

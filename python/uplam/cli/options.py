@@ -27,6 +27,14 @@ DeviceOption = Annotated[
 """``--device cpu|cuda`` for the perception network of ``--perception checkpoint:...``."""
 
 
+def check_device_name(device: str) -> None:
+    """Raise ValueError unless ``device`` is ``cpu``, ``cuda`` or ``cuda:N`` (checked before
+    the work, also where the perception turns out to need no device)."""
+    kind, _, index = device.partition(":")
+    if kind not in ("cpu", "cuda") or (index and (kind != "cuda" or not index.isdigit())):
+        raise ValueError(f"--device: expected cpu, cuda or cuda:N, got {device!r}")
+
+
 def error_text(exc: BaseException) -> str:
     """The message of ``exc`` for an ``error:`` line (a KeyError's str() adds quotes)."""
     if isinstance(exc, KeyError) and exc.args:

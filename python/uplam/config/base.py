@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 from types import NoneType
-from typing import Any, TypeVar, get_args
+from typing import Annotated, Any, TypeVar, get_args, get_origin
 
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator
@@ -51,6 +51,15 @@ def _is_number_field(annotation: Any) -> bool:
     return {annotation} in numbers or set(get_args(annotation)) in numbers
 
 
+def _is_number_sequence(annotation: Any) -> bool:
+    """A list or tuple of ints or floats (e.g. ``list[NonNegativeInt]``, ``tuple[float, ...]``)."""
+    if get_origin(annotation) not in (list, tuple):
+        return False
+    items = [a for a in get_args(annotation) if a is not Ellipsis]
+    plain = [get_args(a)[0] if get_origin(a) is Annotated else a for a in items]
+    return bool(plain) and all(a in (int, float) for a in plain)
+
+
 class ConfigModel(BaseModel):
     """Unknown keys are errors (a typo must not silently fall back to a default); numbers
     must be finite, and true / false are not numbers."""
@@ -61,8 +70,16 @@ class ConfigModel(BaseModel):
     @classmethod
     def _no_booleans_as_numbers(cls, value: Any, info: ValidationInfo) -> Any:
         field = cls.model_fields.get(info.field_name or "")
-        if isinstance(value, bool) and field is not None and _is_number_field(field.annotation):
+        if field is None:
+            return value
+        if isinstance(value, bool) and _is_number_field(field.annotation):
             raise ValueError("expected a number, not a boolean")
+        if (
+            isinstance(value, list | tuple)
+            and any(isinstance(v, bool) for v in value)
+            and _is_number_sequence(field.annotation)
+        ):
+            raise ValueError("expected numbers, not booleans")
         return value
 
     def to_yaml(self) -> str:

@@ -536,7 +536,7 @@ class FolderDataset:
             line = int(np.argmax(steps <= 0)) + 2
             raise DriveFormatError(
                 f"{self.path / 'timestamps.txt'}: line {line}: timestamps must increase "
-                f"({self.timestamps[line - 2]!r} then {self.timestamps[line - 1]!r})"
+                f"({float(self.timestamps[line - 2])!r} then {float(self.timestamps[line - 1])!r})"
             )
         self._poses: np.ndarray | None = None
         if (self.path / "poses.txt").exists():

@@ -6,6 +6,7 @@ from uplam.io.results import (
     check_output_dir,
     create_run_dir,
     discard_run_dir,
+    first_missing_folder,
     prepare_output_dir,
 )
 
@@ -17,5 +18,6 @@ __all__ = [
     "check_output_dir",
     "create_run_dir",
     "discard_run_dir",
+    "first_missing_folder",
     "prepare_output_dir",
 ]

@@ -44,12 +44,32 @@ def check_output_dir(path: str | Path) -> Path:
     return folder
 
 
-def discard_run_dir(run: Path) -> None:
-    """Undo :func:`create_run_dir` for a command that failed before writing anything: remove
-    the empty folder and point ``latest`` back at the newest remaining run (or remove it)."""
+def first_missing_folder(path: str | Path) -> Path | None:
+    """The outermost of ``path`` and its parents that does not exist yet (None: it exists):
+    what creating ``path`` would add, for :func:`discard_run_dir` to take back."""
+    missing = None
+    for folder in (Path(path), *Path(path).parents):
+        if folder.exists():
+            break
+        missing = folder
+    return missing
+
+
+def discard_run_dir(run: Path, up_to: Path | None = None) -> None:
+    """Undo :func:`create_run_dir` (or the creation of an output folder) for a command that
+    failed before writing anything: remove the empty folder, and its empty parents up to
+    ``up_to`` (see :func:`first_missing_folder`), and point ``latest`` back at the newest
+    remaining run (or remove it)."""
     if not run.is_dir() or any(run.iterdir()):
         return
     run.rmdir()
+    if up_to is not None and up_to != run and up_to in run.parents:
+        for parent in run.parents:
+            if any(parent.iterdir()):
+                break
+            parent.rmdir()
+            if parent == up_to:
+                break
     root, link = run.parent, run.parent / "latest"
     if not link.is_symlink() or os.readlink(link) != run.name:
         return
