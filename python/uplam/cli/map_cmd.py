@@ -264,14 +264,7 @@ def map_command(
     from uplam.data.dataset import check_taxonomy, gt_map, gt_poses
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
-    from uplam.io import (
-        OutputFolderError,
-        atomic_write_text,
-        create_run_dir,
-        discard_run_dir,
-        first_missing_folder,
-        prepare_output_dir,
-    )
+    from uplam.io import OutputFolderError, RunFolder, atomic_write_text
     from uplam.mapping import MapBuilder
     from uplam.perception.providers import resolve_perception
 
@@ -284,18 +277,14 @@ def map_command(
     if len(datasets) > 1 or scheduler is not None or store is not None:
         from uplam.distributed.cli import fleet_map
 
-        new_top = first_missing_folder(out) if out is not None else None
-        created = out is None or new_top is not None
         try:
-            fleet_dir = (
-                prepare_output_dir(out) if out is not None else create_run_dir(cfg.run.results_dir)
-            )
+            fleet_folder = RunFolder.open(out, cfg.run.results_dir)
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
         try:
             fleet_map(
                 datasets,
-                run_dir=fleet_dir,
+                run_dir=fleet_folder.path,
                 cfg=cfg,
                 dataloader=dataloader,
                 perception=perception,
@@ -309,8 +298,8 @@ def map_command(
                 progress=progress,
             )
         except typer.Exit as exc:
-            if exc.exit_code and created:
-                discard_run_dir(fleet_dir, up_to=new_top)
+            if exc.exit_code:
+                fleet_folder.discard()
             raise
         return
     if workers is not None:
@@ -336,21 +325,18 @@ def map_command(
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(error_text(exc)) from None
 
-    new_top = first_missing_folder(out) if out is not None else None
-    created = out is None or new_top is not None
-    root = cfg.run.results_dir
     try:
-        run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
+        folder = RunFolder.open(out, cfg.run.results_dir)
     except OutputFolderError as exc:
         raise _fail(f"--out: {exc}") from None
+    run_dir = folder.path
     try:
         if kind == "dataset" and gt_poses(ds) is None:
             pose_table = None  # each frame's own pose, read while mapping
         else:
             pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
     except (ValueError, FileNotFoundError, ImportError) as exc:
-        if created:
-            discard_run_dir(run_dir, up_to=new_top)
+        folder.discard()
         raise _fail(error_text(exc)) from None
 
     builder = MapBuilder(cfg)
@@ -371,8 +357,7 @@ def map_command(
             bar.set_postfix(points=report.integrated, cells=builder.num_cells, refresh=False)
     except ValueError as exc:
         bar.close()
-        if created:
-            discard_run_dir(run_dir, up_to=new_top)
+        folder.discard()
         text = str(exc) if str(exc).startswith(f"frame {i}") else f"frame {i}: {exc}"
         raise _fail(f"{dataset}: {text}", code=1) from None
     bar.close()

@@ -3,6 +3,7 @@
 from uplam.io.atomic import atomic_write, atomic_write_bytes, atomic_write_text
 from uplam.io.results import (
     OutputFolderError,
+    RunFolder,
     check_output_dir,
     create_run_dir,
     discard_run_dir,
@@ -12,6 +13,7 @@ from uplam.io.results import (
 
 __all__ = [
     "OutputFolderError",
+    "RunFolder",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_text",

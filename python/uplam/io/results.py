@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
@@ -132,3 +133,27 @@ def update_latest_link(root: Path, run: Path) -> None:
             link.unlink()
         if not link.exists():
             link.write_text(run.name + "\n", encoding="utf-8")
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """The output folder of one command run and what the command created for it, so that a
+    failed run can take it back (:func:`discard_run_dir`)."""
+
+    path: Path
+    created_from: Path | None  # outermost folder this run created; None: ``path`` existed
+
+    @classmethod
+    def open(cls, out: str | Path | None, results_root: str | Path) -> RunFolder:
+        """``out`` itself (created with its parents if needed), or a new
+        ``results_root/<timestamp>/`` without ``out``; raises :class:`OutputFolderError`."""
+        if out is None:
+            run = create_run_dir(results_root)
+            return cls(run, run)
+        created_from = first_missing_folder(out)
+        return cls(prepare_output_dir(out), created_from)
+
+    def discard(self) -> None:
+        """After a failure: remove what this run created if it is still empty."""
+        if self.created_from is not None:
+            discard_run_dir(self.path, up_to=self.created_from)
