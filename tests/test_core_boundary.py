@@ -3,6 +3,8 @@ the exception classes form one hierarchy, and values the kernels would misread a
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -153,3 +155,68 @@ def test_a_cell_with_nan_uncertainty_is_dropped_not_weighted():
     )
     _, class_score, _, compared, _ = scores
     assert compared.tolist() == [1] and class_score.tolist() == [1.0]
+
+
+def _shade(**changes):
+    args = dict(
+        sign_material=1, sign_back_color=[0.0] * 3, light_material=2, lamp_phase=0,
+        lamp_radius=0.1, lamp_heights=[0.0] * 3, lamp_colors=[[0.0] * 3] * 3, lamp_dim=0.5,
+        sun=[0.0, 0.0, 1.0], ambient=0.3, diffuse=0.7, textures=[(1.0, 1.0, 0)] * 2,
+        haze_distance=100.0, sky_color=[0.0] * 3, sky_gradient=(0.0, 0.0),
+        exposure=[1.0] * 3, pixel_noise=0.0, noise_seed=0,
+    )  # fmt: skip
+    args.update(changes)
+    return _core.shade_rgb(*([None] * 10), **args)
+
+
+_WEIGHTS = np.ones(3)
+_PARTICLES = np.zeros((3, 3))
+_GRID = _core.PanopticGrid(0.1, 64, 4)
+_INTEGER_ARGUMENTS = {
+    "n": lambda v: _core.resample(_WEIGHTS, v, "systematic", 0),
+    "seed": lambda v: _core.resample(_WEIGHTS, 3, "systematic", v),
+    "min_particles": lambda v: _core.kld_sample_size(
+        _PARTICLES, _WEIGHTS, 0.5, 0.1, 0.05, 2.3, v, 10, 0
+    ),
+    "max_particles": lambda v: _core.kld_sample_size(
+        _PARTICLES, _WEIGHTS, 0.5, 0.1, 0.05, 2.3, 1, v, 0
+    ),
+    "k": lambda v: _core.kld_required_particles(v, 0.05, 2.3),
+    "pcg64 seed": lambda v: _core.pcg64_uniform(v, 3),
+    "pcg64 n": lambda v: _core.pcg64_uniform(0, v),
+    "num_classes": lambda v: _score(num_classes=v),
+    "window[0]": lambda v: _score(window=(v, 0, 0.1)),
+    "packing num_classes": lambda v: _core.pack_global_labels(
+        np.zeros((2, 2), np.uint8), np.zeros((2, 2), np.int32), v
+    ),
+    "tile_size": lambda v: _core.PanopticGrid(0.1, v, 4),
+    "grid num_classes": lambda v: _core.PanopticGrid(0.1, 64, v),
+    "ix0": lambda v: _GRID.dense("evidential", v, 0, 1, 1, False),
+    "ny": lambda v: _GRID.dense("evidential", 0, 0, 1, v, False),
+    "azimuth_steps": lambda v: _scene().lidar_scan(POSE, np.zeros(1), v, 0.1, 50.0),
+    "width": lambda v: _scene().render_camera(POSE, K, v, 2, 10.0),
+    "noise_factor": lambda v: _core.evidential_logits(
+        None, None, None, None, v, None, 1, 0.0, 1.0, 0.0, 1.0, 1.0
+    ),
+    "lamp_phase": lambda v: _shade(lamp_phase=v),
+    "noise_seed": lambda v: _shade(noise_seed=v),
+}
+
+
+@pytest.mark.parametrize("label", sorted(_INTEGER_ARGUMENTS))
+@pytest.mark.parametrize("value", [-(2**63) - 1, 2**64, True, 2.0, 2**200])
+def test_integer_arguments_are_checked_by_name(label, value):
+    name = label.split()[-1]
+    with pytest.raises(_core.InvalidParameterError, match=rf"^{re.escape(name)}[ :].*integer"):
+        _INTEGER_ARGUMENTS[label](value)
+
+
+@pytest.mark.parametrize("name", ["n", "seed", "tile_size", "noise_factor", "width"])
+def test_negative_counts_and_seeds_name_the_argument(name):
+    with pytest.raises(_core.InvalidParameterError, match=rf"^{name}: .* got -1$"):
+        _INTEGER_ARGUMENTS[name](-1)
+
+
+def test_numpy_integers_are_accepted_as_integers():
+    assert _core.resample(_WEIGHTS, np.int32(3), "systematic", np.uint64(7)).shape == (3,)
+    assert _GRID.dense("evidential", np.int64(-5), 0, np.uint8(2), 1, False)[1].shape == (1, 2)

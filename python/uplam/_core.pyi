@@ -1,7 +1,10 @@
 """Type stubs of the compiled extension ``uplam._core`` (Rust, PyO3).
 
 All array arguments must be C-contiguous numpy arrays of the stated dtype and shape; anything
-else raises ShapeError (a ValueError) naming the argument. The GIL is released during work.
+else raises ShapeError (a ValueError) naming the argument. Integer arguments take Python or
+numpy integers within their type's range (counts and seeds >= 0); a bool, a float or a value
+out of range raises InvalidParameterError (a ValueError) naming the argument. The GIL is
+released during work.
 """
 
 from typing import final

@@ -42,12 +42,12 @@ fn score_particles<'py>(
     global_labels: &Bound<'py, PyAny>,
     global_instances: Option<&Bound<'py, PyAny>>,
     flagged: bool,
-    window: (i64, i64, f64),
+    window: (Bound<'py, PyAny>, Bound<'py, PyAny>, f64),
     local_xy: &Bound<'py, PyAny>,
     local_classes: &Bound<'py, PyAny>,
     local_uncertainty: &Bound<'py, PyAny>,
     local_instances: &Bound<'py, PyAny>,
-    num_classes: usize,
+    num_classes: &Bound<'py, PyAny>,
     metric: &str,
     regularizer: Option<f64>,
     use_uncertainty: bool,
@@ -72,7 +72,7 @@ fn score_particles<'py>(
     let lu = validate::array::<f32>(local_uncertainty, "local_uncertainty", &[Some(m)], &m_text)?;
     let li = validate::array::<i32>(local_instances, "local_instances", &[Some(m)], &m_text)?;
     let opts = ScoringOptions {
-        num_classes,
+        num_classes: validate::integer(num_classes, "num_classes")?,
         metric: ClassMetric::parse(metric).map_err(core_err)?,
         regularizer,
         use_uncertainty,
@@ -80,7 +80,11 @@ fn score_particles<'py>(
         use_instances,
         instance_mean: InstanceMean::parse(instance_mean).map_err(core_err)?,
     };
-    let (ix0, iy0, resolution) = window;
+    let (ix0, iy0, resolution) = (
+        validate::integer::<i64>(&window.0, "window[0] (ix0)")?,
+        validate::integer::<i64>(&window.1, "window[1] (iy0)")?,
+        window.2,
+    );
     let parts = parts.as_slice()?;
     let labels = labels.as_slice()?;
     let inst = match &inst {
@@ -117,8 +121,9 @@ fn pack_global_labels<'py>(
     py: Python<'py>,
     classes: &Bound<'py, PyAny>,
     instances: &Bound<'py, PyAny>,
-    num_classes: usize,
+    num_classes: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyArray2<u8>>> {
+    let num_classes: usize = validate::integer(num_classes, "num_classes")?;
     let c = validate::array::<u8>(classes, "classes", &[None, None], "(ny, nx)")?;
     let (ny, nx) = (c.shape()[0], c.shape()[1]);
     let i = validate::array::<i32>(
@@ -147,10 +152,12 @@ fn pack_global_labels<'py>(
 fn resample<'py>(
     py: Python<'py>,
     weights: &Bound<'py, PyAny>,
-    n: usize,
+    n: &Bound<'py, PyAny>,
     method: &str,
-    seed: u64,
+    seed: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let n: usize = validate::integer(n, "n")?;
+    let seed: u64 = validate::integer(seed, "seed")?;
     let w = validate::array::<f64>(weights, "weights", &[None], "(P,)")?;
     let method = ResamplingMethod::parse(method).map_err(core_err)?;
     let w = w.as_slice()?;
@@ -176,10 +183,13 @@ fn kld_sample_size<'py>(
     bin_yaw: f64,
     epsilon: f64,
     z: f64,
-    min_particles: usize,
-    max_particles: usize,
-    seed: u64,
+    min_particles: &Bound<'py, PyAny>,
+    max_particles: &Bound<'py, PyAny>,
+    seed: &Bound<'py, PyAny>,
 ) -> PyResult<(usize, usize)> {
+    let min_particles: usize = validate::integer(min_particles, "min_particles")?;
+    let max_particles: usize = validate::integer(max_particles, "max_particles")?;
+    let seed: u64 = validate::integer(seed, "seed")?;
     let p = validate::array::<f64>(particles, "particles", &[None, Some(3)], "(P, 3)")?;
     let n = p.shape()[0];
     let w = validate::array::<f64>(weights, "weights", &[Some(n)], &format!("({n},)"))?;
@@ -198,14 +208,21 @@ fn kld_sample_size<'py>(
 
 /// kld_required_particles(k, epsilon, z) -> float: Fox 2003's n(k), rounded up.
 #[pyfunction]
-fn kld_required_particles(k: usize, epsilon: f64, z: f64) -> PyResult<f64> {
+fn kld_required_particles(k: &Bound<'_, PyAny>, epsilon: f64, z: f64) -> PyResult<f64> {
+    let k: usize = validate::integer(k, "k")?;
     loc::check_bound_parameters(epsilon, z).map_err(core_err)?;
     Ok(loc::kld_required_particles(k, epsilon, z))
 }
 
 /// pcg64_uniform(seed, n) -> (n,) float64 uniforms in [0, 1) from the core's seeded PCG64.
 #[pyfunction]
-fn pcg64_uniform<'py>(py: Python<'py>, seed: u64, n: usize) -> PyResult<Bound<'py, PyArray1<f64>>> {
+fn pcg64_uniform<'py>(
+    py: Python<'py>,
+    seed: &Bound<'py, PyAny>,
+    n: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let seed: u64 = validate::integer(seed, "seed")?;
+    let n: usize = validate::integer(n, "n")?;
     if n > loc::MAX_DRAWS {
         return Err(InvalidParameterError::new_err(format!(
             "n: at most {} values, got {n}",

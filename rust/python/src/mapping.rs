@@ -93,7 +93,13 @@ fn layers_to_py<'py>(
 impl PyPanopticGrid {
     /// PanopticGrid(resolution, tile_size, num_classes): meters per cell, cells per tile edge, K.
     #[new]
-    fn new(resolution: f64, tile_size: usize, num_classes: usize) -> PyResult<Self> {
+    fn new(
+        resolution: f64,
+        tile_size: &Bound<'_, PyAny>,
+        num_classes: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let tile_size = validate::integer(tile_size, "tile_size")?;
+        let num_classes = validate::integer(num_classes, "num_classes")?;
         let params = GridParams::new(resolution, tile_size, num_classes).map_err(core_err)?;
         Ok(PyPanopticGrid {
             inner: PanopticGrid::new(params),
@@ -237,12 +243,16 @@ impl PyPanopticGrid {
         &self,
         py: Python<'py>,
         method: &str,
-        ix0: i64,
-        iy0: i64,
-        nx: usize,
-        ny: usize,
+        ix0: &Bound<'py, PyAny>,
+        iy0: &Bound<'py, PyAny>,
+        nx: &Bound<'py, PyAny>,
+        ny: &Bound<'py, PyAny>,
         with_probabilities: bool,
     ) -> PyResult<LayersTuple<'py>> {
+        let ix0: i64 = validate::integer(ix0, "ix0")?;
+        let iy0: i64 = validate::integer(iy0, "iy0")?;
+        let nx: usize = validate::integer(nx, "nx")?;
+        let ny: usize = validate::integer(ny, "ny")?;
         let m = aggregator(method)?;
         let grid = &self.inner;
         let w = Window { ix0, iy0, nx, ny };
@@ -333,8 +343,8 @@ impl PyPanopticGrid {
     fn from_raw<'py>(
         py: Python<'py>,
         resolution: f64,
-        tile_size: usize,
-        num_classes: usize,
+        tile_size: &Bound<'py, PyAny>,
+        num_classes: &Bound<'py, PyAny>,
         ix: &Bound<'py, PyAny>,
         iy: &Bound<'py, PyAny>,
         counts: &Bound<'py, PyAny>,
@@ -344,6 +354,8 @@ impl PyPanopticGrid {
         latest_timestamp: &Bound<'py, PyAny>,
         instances: &Bound<'py, PyAny>,
     ) -> PyResult<Self> {
+        let tile_size = validate::integer(tile_size, "tile_size")?;
+        let num_classes = validate::integer(num_classes, "num_classes")?;
         let params = GridParams::new(resolution, tile_size, num_classes).map_err(core_err)?;
         let k = num_classes;
         let ix = validate::array::<i64>(ix, "ix", &[None], "(M,)")?;

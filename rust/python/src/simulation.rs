@@ -126,10 +126,13 @@ impl SimScene {
         cylinder_object: &Bound<'_, PyAny>,
         cylinder_instance: &Bound<'_, PyAny>,
         ground_materials: &Bound<'_, PyAny>,
-        ground_origin: (i64, i64),
+        ground_origin: (Bound<'_, PyAny>, Bound<'_, PyAny>),
         resolution: f64,
-        outside_material: u8,
+        outside_material: &Bound<'_, PyAny>,
     ) -> PyResult<Self> {
+        let ground_ix0: i64 = validate::integer(&ground_origin.0, "ground_origin[0] (ix0)")?;
+        let ground_iy0: i64 = validate::integer(&ground_origin.1, "ground_origin[1] (iy0)")?;
+        let outside_material: u8 = validate::integer(outside_material, "outside_material")?;
         let b = validate::array::<f64>(boxes, "boxes", &[None, Some(7)], "(M, 7)")?;
         let nb = b.shape()[0];
         let bm = ids::<u8>(box_material, "box_material", nb)?;
@@ -177,8 +180,8 @@ impl SimScene {
         let scene = py
             .detach(|| {
                 let ground = GroundRaster::new(
-                    ground_origin.0,
-                    ground_origin.1,
+                    ground_ix0,
+                    ground_iy0,
                     nx,
                     ny,
                     resolution,
@@ -218,10 +221,11 @@ impl SimScene {
         py: Python<'py>,
         pose_world_lidar: &Bound<'py, PyAny>,
         elevations: &Bound<'py, PyAny>,
-        azimuth_steps: usize,
+        azimuth_steps: &Bound<'py, PyAny>,
         min_range: f64,
         max_range: f64,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let azimuth_steps: usize = validate::integer(azimuth_steps, "azimuth_steps")?;
         let pose = isometry(pose_world_lidar, "pose_world_lidar")?;
         let elev = validate::array::<f64>(elevations, "elevations", &[None], "(B,)")?;
         let spec = LidarSpec {
@@ -249,10 +253,12 @@ impl SimScene {
         py: Python<'py>,
         pose_world_camera: &Bound<'py, PyAny>,
         intrinsics: &Bound<'py, PyAny>,
-        width: usize,
-        height: usize,
+        width: &Bound<'py, PyAny>,
+        height: &Bound<'py, PyAny>,
         max_depth: f64,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let width: usize = validate::integer(width, "width")?;
+        let height: usize = validate::integer(height, "height")?;
         let pose = isometry(pose_world_camera, "pose_world_camera")?;
         let k = validate::array::<f64>(intrinsics, "intrinsics", &[Some(3), Some(3)], "(3, 3)")?;
         let k = k.as_slice()?;
@@ -353,15 +359,18 @@ fn evidential_logits<'py>(
     distance: &Bound<'py, PyAny>,
     noise: &Bound<'py, PyAny>,
     presence: &Bound<'py, PyAny>,
-    noise_factor: usize,
+    noise_factor: &Bound<'py, PyAny>,
     miscalibration: &Bound<'py, PyAny>,
-    miscalibration_factor: usize,
+    miscalibration_factor: &Bound<'py, PyAny>,
     score_noise: f32,
     noise_distance: f32,
     min_uncertainty: f32,
     max_uncertainty: f32,
     sharpness: f32,
 ) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
+    let noise_factor: usize = validate::integer(noise_factor, "noise_factor")?;
+    let miscalibration_factor: usize =
+        validate::integer(miscalibration_factor, "miscalibration_factor")?;
     let sc = validate::array::<f32>(scores, "scores", &[None, None, None], "(H, W, C)")?;
     let sh = shape_of(scores, "scores")?;
     let (h, w, c) = (sh[0], sh[1], sh[2]);
@@ -468,10 +477,10 @@ fn shade_rgb<'py>(
     material_colors: &Bound<'py, PyAny>,
     object_colors: &Bound<'py, PyAny>,
     landmark_boxes: &Bound<'py, PyAny>,
-    sign_material: u8,
+    sign_material: &Bound<'py, PyAny>,
     sign_back_color: Vec<f32>,
-    light_material: u8,
-    lamp_phase: i64,
+    light_material: &Bound<'py, PyAny>,
+    lamp_phase: &Bound<'py, PyAny>,
     lamp_radius: f32,
     lamp_heights: Vec<f32>,
     lamp_colors: Vec<Vec<f32>>,
@@ -485,8 +494,12 @@ fn shade_rgb<'py>(
     sky_gradient: (f32, f32),
     exposure: Vec<f32>,
     pixel_noise: f32,
-    noise_seed: u64,
+    noise_seed: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    let sign_material: u8 = validate::integer(sign_material, "sign_material")?;
+    let light_material: u8 = validate::integer(light_material, "light_material")?;
+    let lamp_phase: i64 = validate::integer(lamp_phase, "lamp_phase")?;
+    let noise_seed: u64 = validate::integer(noise_seed, "noise_seed")?;
     let mat = validate::array::<u8>(material, "material", &[None, None], "(H, W)")?;
     let sh = shape_of(material, "material")?;
     let (h, w) = (sh[0], sh[1]);

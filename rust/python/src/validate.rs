@@ -4,6 +4,7 @@ use numpy::{
     Element, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
+use pyo3::types::{PyBool, PyInt};
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -83,6 +84,50 @@ pub fn rigid_pose(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Matrix3<f64>,
     }
     Ok((r, Vector3::new(v[3], v[7], v[11])))
 }
+
+/// A Python int (or numpy integer) as `T`: anything else, a bool, or a value outside `T`'s
+/// range raises `InvalidParameterError` naming the argument (pyo3's own conversion raises
+/// an unnamed `OverflowError` for `-1` as `usize`).
+pub fn integer<T>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<T>
+where
+    T: TryFrom<i128> + IntegerRange,
+{
+    let refuse = |got: String| {
+        InvalidParameterError::new_err(format!(
+            "{name}: expected an integer in [{}, {}], got {got}",
+            T::LOWEST,
+            T::HIGHEST
+        ))
+    };
+    if obj.is_instance_of::<PyBool>() {
+        return Err(refuse("a bool".to_owned()));
+    }
+    let wide = obj.extract::<i128>().map_err(|_| {
+        refuse(if obj.is_instance_of::<PyInt>() {
+            "an integer beyond 128 bits".to_owned()
+        } else {
+            type_label(obj)
+        })
+    })?;
+    T::try_from(wide).map_err(|_| refuse(wide.to_string()))
+}
+
+/// The range of an integer type, as an error message states it.
+pub trait IntegerRange {
+    const LOWEST: i128;
+    const HIGHEST: i128;
+}
+
+macro_rules! integer_range {
+    ($($t:ty),*) => {
+        $(impl IntegerRange for $t {
+            const LOWEST: i128 = <$t>::MIN as i128;
+            const HIGHEST: i128 = <$t>::MAX as i128;
+        })*
+    };
+}
+
+integer_range!(u8, u64, usize, i64);
 
 /// numpy's name of a Rust element type, as users write it (`float32`, not `f32`).
 fn numpy_dtype_name(rust_name: &str) -> &str {
