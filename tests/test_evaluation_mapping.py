@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uplam.classes import PAPER_TAXONOMY, VOID_ID
+from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy
 from uplam.data import GroundTruthMap, LandmarkTable
 from uplam.evaluation import (
     align_to_window,
@@ -240,3 +240,30 @@ def test_align_to_window_round_trip(dx, dy):
     overlap = back != -1
     np.testing.assert_array_equal(back[overlap], layer[overlap])
     assert overlap.sum() == max(0, 6 - abs(dx)) * max(0, 4 - abs(dy))
+
+
+def test_map_ground_truth_and_taxonomy_of_other_classes_are_refused():
+    gt = toy_ground_truth()
+    three = ClassTaxonomy.from_specs(
+        [("drivable", (0, 0, 0), False), ("marking", (1, 1, 1), False), ("sign", (2, 2, 2), True)]
+    )
+    with pytest.raises(ValueError, match="predicted: class id 3, but there are 3 classes"):
+        evaluate_map(perfect_layers(gt), gt.window, gt.landmarks, gt, three)
+    no_light = perfect_layers(gt)
+    no_light.classes[no_light.classes == LIGHT] = 0
+    with pytest.raises(ValueError, match="ground_truth: class id 3, but there are 3 classes"):
+        evaluate_map(no_light, gt.window, gt.landmarks, gt, three)
+    layers = perfect_layers(gt)
+    layers.classes[0, 0] = 7
+    with pytest.raises(ValueError, match="predicted: class id 7"):
+        evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+    with_probabilities = ProbabilityLayers(
+        **vars(perfect_layers(gt)), probabilities=np.zeros((20, 30, 3), np.float32)
+    )
+    with pytest.raises(ValueError, match="layers: 3 classes, the taxonomy has 4"):
+        evaluate_map(with_probabilities, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+
+
+@dataclass
+class ProbabilityLayers(Layers):
+    probabilities: np.ndarray

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 
@@ -329,3 +332,59 @@ def test_final_map_renames_the_instance_layer_and_keeps_the_cells():
     for f, pose in frames:
         off.integrate(f, None, pose)
     assert off.final_map().landmarks.ids.tolist() == [1, 2]
+
+
+def test_threads_share_one_builder_without_losing_or_doubling_frames():
+    frames = sign_frames(16, np.random.default_rng(4), drive=0.0)
+    serial = MapBuilder()
+    for f, pose in frames:
+        serial.integrate(f, None, pose)
+    shared, errors, stop = MapBuilder(), [], threading.Event()
+
+    def integrate(part):
+        for f, pose in part:
+            shared.integrate(f, None, pose)
+
+    def snapshots():
+        while not stop.is_set():
+            try:
+                snap = shared.map
+                snap.layers()
+                _ = snap.num_cells, shared.num_cells
+            except Exception as exc:  # any error here is the finding
+                errors.append(exc)
+
+    reader = threading.Thread(target=snapshots)
+    reader.start()
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            list(pool.map(integrate, [frames[0::2], frames[1::2]]))
+    finally:
+        stop.set()
+        reader.join()
+    assert errors == []
+    assert shared.map.raw_cells().equals(serial.map.raw_cells())
+    kept = sum(r.instances for r in shared.reports)
+    assert kept == 16 and int(shared.map.landmark_data.observations.sum()) == kept
+
+
+def test_landmark_arrays_handed_out_are_read_only_and_not_shared():
+    b = MapBuilder()
+    for f, pose in sign_frames(2, np.random.default_rng(5), drive=0.0):
+        b.integrate(f, None, pose)
+    m = b.map
+    copy = m.copy()
+    with pytest.raises(ValueError, match="read-only"):
+        m.landmark_data.num_points[0] = 999
+    counts = np.array([7], np.int64)
+    data = LandmarkData(
+        np.array([1]), np.array([2], np.uint8), np.ones((1, 3)), counts, np.array([1])
+    )
+    counts[0] = 1
+    assert data.num_points.tolist() == [7]
+    assert copy.landmark_data.num_points.tolist() == m.landmark_data.num_points.tolist()
+
+
+def test_builder_refuses_a_config_section():
+    with pytest.raises(ValueError, match=r"config: expected a uplam\.config\.UplamConfig"):
+        MapBuilder(UplamConfig().mapping)  # type: ignore[arg-type]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -88,6 +89,36 @@ def as_pose(value: object, name: str) -> np.ndarray:
     # within the tolerance the last row is exact, as the compiled core requires
     pose[3] = [0.0, 0.0, 0.0, 1.0]
     return pose
+
+
+def as_integer(value: object, name: str, *, minimum: int | None = None) -> int:
+    """An int (or numpy integer, or an integral float such as 5.0) >= ``minimum``; a bool,
+    a string or a fraction raises ValueError naming the argument."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        raise ValueError(f"{name}: expected an integer, got {value!r}")
+    if isinstance(value, (float, np.floating)) and not float(value).is_integer():
+        raise ValueError(f"{name}: expected an integer, got {value!r}")
+    out = int(value)
+    if minimum is not None and out < minimum:
+        raise ValueError(f"{name}: must be >= {minimum}, got {out}")
+    return out
+
+
+def as_seed(value: object, name: str) -> np.random.Generator:
+    """A ``numpy.random.Generator`` as given, or one seeded with an integer >= 0."""
+    if isinstance(value, np.random.Generator):
+        return value
+    return np.random.default_rng(as_integer(value, name, minimum=0))
+
+
+def sequence_index(index: object, length: int, what: str) -> int:
+    """``index`` (negative counts from the end, as for a list) as a position in
+    ``0 .. length - 1``; IndexError beyond, TypeError for a non-integer as lists raise."""
+    i = operator.index(index)  # type: ignore[arg-type]
+    position = i + length if i < 0 else i
+    if not 0 <= position < length:
+        raise IndexError(f"frame index {i} out of range for {what} of {length} frames")
+    return position
 
 
 def readonly(arr: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 import numpy as np
 from PIL import Image
 
-from uplam._validation import as_array, as_pose
+from uplam._validation import as_array, as_pose, sequence_index
 from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
 from uplam.data import (
     Calibration,
@@ -583,12 +583,7 @@ class FolderDataset:
         return self.calibration.camera_names
 
     def _index(self, index: int) -> int:
-        i = int(index)
-        if i < 0:
-            i += self.num_frames
-        if not 0 <= i < self.num_frames:
-            raise IndexError(f"frame index {index} out of range for {self.num_frames} frames")
-        return i
+        return sequence_index(index, self.num_frames, "a drive folder")
 
     def read_points(self, index: int) -> np.ndarray:
         """(N, C) float32 LiDAR points of frame ``index``."""

@@ -49,6 +49,7 @@ from typing import ClassVar
 import numpy as np
 from PIL import Image
 
+from uplam._validation import sequence_index
 from uplam.data.calibration import Calibration, CameraCalibration
 from uplam.data.frame import Frame
 from uplam.geometry.poses import invert_se3
@@ -395,13 +396,7 @@ class KittiRawDataset:
 
     # internals ------------------------------------------------------------------------------
     def _check_index(self, index: int) -> int:
-        n = len(self)
-        i = int(index)
-        if i < 0:
-            i += n
-        if not 0 <= i < n:
-            raise IndexError(f"frame index {index} out of range for {n} frames")
-        return i
+        return sequence_index(index, len(self), "a KITTI drive")
 
     def _load_timestamps(self, n: int) -> tuple[np.ndarray, str]:
         candidates = [self.path / "velodyne_points" / "timestamps.txt"]

@@ -168,7 +168,17 @@ def evaluate_map(
     coverage_margin_m: float = 1.0,
     center_gate_m: float = 2.0,
 ) -> MapScores:
-    """Score one map's layers (over ``window``) against ``ground_truth``."""
+    """Score one map's layers (over ``window``) against ``ground_truth``.
+
+    The layers, the ground truth and ``taxonomy`` must have the same classes (ValueError
+    otherwise).
+    """
+    probabilities = getattr(layers, "probabilities", None)
+    if probabilities is not None and probabilities.shape[-1] != taxonomy.num_classes:
+        raise ValueError(
+            f"layers: {probabilities.shape[-1]} classes, the taxonomy has "
+            f"{taxonomy.num_classes} ({', '.join(taxonomy.names)})"
+        )
     gw = ground_truth.window
     classes, _, uncertainty, evaluate = _on_ground_truth(layers, window, ground_truth)
     instances = align_to_window(layers.instances, window, gw, 0)

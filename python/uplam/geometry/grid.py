@@ -18,7 +18,10 @@ from uplam import _core
 def transform_points_se2(points: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
     """Apply an SE(2) pose (x, y, yaw; meters, radians) to (N, 2) points -> (N, 2) float64."""
     arr = np.ascontiguousarray(points, dtype=np.float64)
-    x, y, yaw = (float(v) for v in pose)
+    values = np.asarray(pose, dtype=np.float64)
+    if values.shape != (3,):
+        raise ValueError(f"pose: expected (x, y, yaw), got {pose!r}")
+    x, y, yaw = (float(v) for v in values)
     return _core.transform_points_se2(arr, (x, y, yaw))
 
 

@@ -37,6 +37,7 @@ from typing import Literal
 import numpy as np
 
 from uplam import _core
+from uplam._validation import as_integer, as_seed
 from uplam.config.models import LocalizationConfig
 from uplam.geometry.poses import wrap_angle
 from uplam.localization.estimate import PoseEstimate, estimate_pose
@@ -113,10 +114,7 @@ class ParticleFilter:
         self.global_map = global_map
         self.options = ScoringOptions.from_config(self.config)
         self.motion = MotionModel.from_config(self.config.motion)
-        if isinstance(rng, np.random.Generator):
-            self.rng = rng
-        else:
-            self.rng = np.random.default_rng(self.config.seed if rng is None else rng)
+        self.rng = as_seed(self.config.seed if rng is None else rng, "rng")
         self.particles = np.zeros((0, 3))
         self.log_weights = np.zeros(0)
         self.stats = FilterStats()
@@ -206,14 +204,9 @@ class ParticleFilter:
         self._reset_recovery()
 
     def _count(self, num_particles: int | None) -> int:
-        if num_particles is not None and (
-            isinstance(num_particles, bool) or not float(num_particles).is_integer()
-        ):
-            raise ValueError(f"num_particles: expected an integer, got {num_particles!r}")
-        n = self.config.num_particles if num_particles is None else int(num_particles)
-        if n < 1:
-            raise ValueError(f"num_particles: must be >= 1, got {n}")
-        return n
+        if num_particles is None:
+            return self.config.num_particles
+        return as_integer(num_particles, "num_particles", minimum=1)
 
     def _require_particles(self) -> None:
         if self.num_particles == 0:

@@ -109,6 +109,11 @@ class Localizer:
                 f"{taxonomy.num_classes} ({', '.join(taxonomy.names)}); use the configuration "
                 "the map was built with (e.g. --config with its config.yaml)"
             )
+        for name, source in (("local_maps", local_maps), ("perception", perception)):
+            if source is not None and not callable(source):
+                raise ValueError(
+                    f"{name}: expected a callable taking a Frame, got {type(source).__name__}"
+                )
         self._local_maps = local_maps
         self._perception = perception
 

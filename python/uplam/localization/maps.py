@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from uplam import _core
-from uplam._validation import as_array, readonly
+from uplam._validation import as_array, as_integer, readonly
 from uplam.classes import VOID_ID
 from uplam.data.ground_truth import GroundTruthMap
 from uplam.geometry.grid import GridWindow
@@ -63,7 +63,7 @@ class GlobalMap:
             raise ValueError(f"window: expected a GridWindow, got {type(self.window).__name__}")
         ny, nx = self.window.shape
         text = f"({ny}, {nx})"
-        k = int(self.num_classes)
+        k = as_integer(self.num_classes, "num_classes")
         if not 1 <= k < VOID_ID:
             raise ValueError(f"num_classes: expected 1..{VOID_ID - 1}, got {self.num_classes}")
         classes = as_array(self.classes, "classes", (ny, nx), np.uint8, shape_text=text)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uplam._validation import as_seed
 from uplam.geometry.poses import relative_pose, se2_from_se3
 
 
@@ -83,6 +84,6 @@ def simulate_odometry(
         if np.all(np.isfinite(steps)) and np.all(steps > 0):
             dt = steps
     true_v = inc / dt[:, None] if n > 1 else np.zeros((0, 3))
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    rng = as_seed(seed, "seed")
     noisy = true_v + rng.normal(size=true_v.shape) * (relative_sigma * np.abs(true_v))
     return Odometry(velocities=noisy, true_velocities=true_v, dt=dt)

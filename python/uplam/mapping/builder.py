@@ -9,6 +9,7 @@ keeps the totals in :attr:`MapBuilder.counters`.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
@@ -110,9 +111,16 @@ class MapBuilder:
 
     config: grid resolution and tile size (``mapping``), association range (``association``),
     landmark filtering and tracking (``landmarks``), classes; defaults of SPEC when None.
+    One builder may be used from several threads: frames are associated in parallel, their
+    map updates and :attr:`map` snapshots take turns (one lock per builder).
     """
 
     def __init__(self, config: UplamConfig | None = None) -> None:
+        if config is not None and not isinstance(config, UplamConfig):
+            raise ValueError(
+                f"config: expected a uplam.config.UplamConfig (the whole configuration, not "
+                f"one section), got {type(config).__name__}"
+            )
         self.config = config if config is not None else UplamConfig()
         self.taxonomy = self.config.taxonomy()
         m = self.config.mapping
@@ -124,6 +132,9 @@ class MapBuilder:
         self._landmarks = LandmarkAccumulator()
         self._counters = MappingCounters()
         self._shared = False
+        # the grid is borrowed mutably while it integrates (GIL released): a second
+        # integrate, or a snapshot that shares the grid, must wait for it
+        self._lock = threading.Lock()
         self.reports: list[FrameReport] = []
         """One :class:`FrameReport` per integrated frame, in order."""
 
@@ -140,18 +151,20 @@ class MapBuilder:
     @property
     def num_cells(self) -> int:
         """Observed cells so far (without taking a snapshot)."""
-        return int(self._grid.num_cells)
+        with self._lock:
+            return int(self._grid.num_cells)
 
     @property
     def map(self) -> PanopticMap:
         """The map so far: a snapshot that later :meth:`integrate` calls do not change."""
-        self._shared = True
-        return PanopticMap(
-            self._grid,
-            self.taxonomy,
-            self._landmarks.data(),
-            track_radius_m=self.config.landmarks.track_radius_m,
-        )
+        with self._lock:
+            self._shared = True
+            return PanopticMap(
+                self._grid,
+                self.taxonomy,
+                self._landmarks.data(),
+                track_radius_m=self.config.landmarks.track_radius_m,
+            )
 
     def final_map(self) -> PanopticMap:
         """The map of the drive as ``uplam map`` and ``uplam demo`` write it: :attr:`map` with
@@ -220,35 +233,36 @@ class MapBuilder:
         if not np.isfinite(ts):
             raise ValueError(f"timestamp: must be finite seconds, got {timestamp}")
         report = FrameReport(index=int(frame_index), timestamp=ts, association=augmented.counts)
-        if augmented.num_points == 0:
-            # nothing observed: the map and the tracker stay as they are
+        with self._lock:
+            if augmented.num_points == 0:
+                # nothing observed: the map and the tracker stay as they are
+                self._record(report)
+                return report
+            if self._shared:
+                self._grid = self._grid.copy()
+                self._shared = False
+            ids, kept, dropped = self._landmark_ids(augmented, pose)
+            stats = self._grid.integrate(
+                augmented.points,
+                pose,
+                augmented.alpha,
+                augmented.log_odds,
+                ids,
+                ts,
+            )
+            report = FrameReport(
+                index=report.index,
+                timestamp=ts,
+                association=augmented.counts,
+                integrated=int(stats["integrated"]),
+                invalid=int(stats["invalid"]),
+                saturated=int(stats["saturated"]),
+                new_cells=int(stats["new_cells"]),
+                instances=kept,
+                instances_dropped=dropped,
+            )
             self._record(report)
             return report
-        if self._shared:
-            self._grid = self._grid.copy()
-            self._shared = False
-        ids, kept, dropped = self._landmark_ids(augmented, pose)
-        stats = self._grid.integrate(
-            augmented.points,
-            pose,
-            augmented.alpha,
-            augmented.log_odds,
-            ids,
-            ts,
-        )
-        report = FrameReport(
-            index=report.index,
-            timestamp=ts,
-            association=augmented.counts,
-            integrated=int(stats["integrated"]),
-            invalid=int(stats["invalid"]),
-            saturated=int(stats["saturated"]),
-            new_cells=int(stats["new_cells"]),
-            instances=kept,
-            instances_dropped=dropped,
-        )
-        self._record(report)
-        return report
 
     def _record(self, report: FrameReport) -> None:
         self._counters = self._counters.add(report)

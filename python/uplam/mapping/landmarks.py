@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uplam._validation import readonly
 from uplam.data.landmarks import LandmarkTable
 from uplam.mapping.association import AugmentedPoints
 
@@ -185,6 +186,8 @@ class LandmarkData:
 
     ids: (L,) int64 > 0, sorted; class_ids: (L,) uint8; point_sums: (L, 3) float64 sum of the
     kept points (world, meters); num_points: (L,) int64; observations: (L,) int64 frames.
+    The arrays are read-only copies of those given, so a map that hands them out, and its
+    copies, cannot be changed through them.
     """
 
     ids: np.ndarray
@@ -194,6 +197,8 @@ class LandmarkData:
     observations: np.ndarray
 
     def __post_init__(self) -> None:
+        for name in ("ids", "class_ids", "point_sums", "num_points", "observations"):
+            object.__setattr__(self, name, readonly(np.array(getattr(self, name))))
         n = self.ids.shape[0]
         for name, shape in [
             ("ids", (n,)),

@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
+from uplam._validation import sequence_index
 from uplam.config.models import UplamConfig
 from uplam.config.simulation import SimulationConfig
 from uplam.data import Calibration, Frame, GroundTruthMap, LandmarkTable, PerceptionImage
@@ -145,13 +146,7 @@ class SyntheticDrive:
         return self.world.ground_truth(counted)
 
     def _index(self, index: int) -> int:
-        n = len(self)
-        i = int(index)
-        if i < 0:
-            i += n
-        if not 0 <= i < n:
-            raise IndexError(f"frame index {index} out of range for a drive of {n} frames")
-        return i
+        return sequence_index(index, len(self), "a drive")
 
     def simulate(self, index: int, *, rgb: bool = True, perception: bool = True) -> SimulatedFrame:
         """Simulate frame ``index`` with its exact truth (the last result is cached)."""

@@ -15,8 +15,12 @@ pub enum CoreError {
     /// A scalar parameter is outside its valid range (e.g. a non-positive resolution).
     #[error("{name}: {reason}")]
     InvalidParameter { name: &'static str, reason: String },
-    /// A value does not fit the target integer type (e.g. a cell index beyond i64).
-    #[error("{name}: value {value} is out of range")]
+    /// A coordinate without a cell: non-finite, or its cell index beyond i64. Printed with
+    /// `{:?}`, which writes 1e300 rather than its 301 digits.
+    #[error(
+        "{name}: coordinate {value:?} m has no cell (non-finite, or floor(coordinate / \
+         resolution) beyond int64)"
+    )]
     OutOfRange { name: &'static str, value: f64 },
 }
 

@@ -1,0 +1,73 @@
+"""The typed Python API refuses what it would misread, naming the argument: counts and class
+counts that are not integers, negative seeds, non-callable sources, short poses, and frame
+indices that are not integers (as a list does)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simulation_support import small_config
+from uplam import UplamConfig
+from uplam.geometry import GridWindow, cell_indices, transform_points_se2
+from uplam.localization import GlobalMap, Localizer, ParticleFilter, simulate_odometry
+from uplam.simulation import SyntheticDrive
+
+
+def _map(num_classes: object = 4) -> GlobalMap:
+    classes = np.zeros((10, 10), np.uint8)
+    return GlobalMap(
+        GridWindow(0, 0, 10, 10, 0.2), classes, np.zeros((10, 10), np.int32), num_classes
+    )  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("bad", [2.7, True, "4"])
+def test_global_map_class_count_must_be_an_integer(bad):
+    with pytest.raises(ValueError, match="num_classes: expected an integer"):
+        _map(bad)
+    assert _map(np.int64(4)).num_classes == 4
+
+
+@pytest.mark.parametrize("bad", ["5", 2.5, True])
+def test_particle_count_must_be_an_integer(bad):
+    pf = ParticleFilter(_map())
+    with pytest.raises(ValueError, match="num_particles: expected an integer"):
+        pf.initialize_gaussian((1.0, 1.0, 0.0), num_particles=bad)
+    pf.initialize_gaussian((1.0, 1.0, 0.0), num_particles=5.0)
+    assert pf.num_particles == 5
+
+
+def test_seeds_must_be_non_negative_integers():
+    with pytest.raises(ValueError, match="rng: must be >= 0"):
+        ParticleFilter(_map(), rng=-1)
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    with pytest.raises(ValueError, match="seed: must be >= 0"):
+        simulate_odometry(poses, seed=-1)
+    with pytest.raises(ValueError, match="seed: expected an integer"):
+        simulate_odometry(poses, seed=1.5)  # type: ignore[arg-type]
+    same = simulate_odometry(poses, seed=np.random.default_rng(3)).velocities
+    assert np.array_equal(same, simulate_odometry(poses, seed=3).velocities)
+
+
+def test_localizer_sources_must_be_callable():
+    with pytest.raises(ValueError, match="local_maps: expected a callable"):
+        Localizer(_map(), UplamConfig(), local_maps=[])  # type: ignore[arg-type]
+
+
+def test_geometry_arguments_are_named():
+    with pytest.raises(ValueError, match=r"pose: expected \(x, y, yaw\)"):
+        transform_points_se2(np.zeros((1, 2)), (0.0, 0.0))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"points: coordinate 1e300 m has no cell") as info:
+        cell_indices(np.array([[1e300, 0.0]]), 0.1)
+    assert len(str(info.value)) < 150
+    with pytest.raises(ValueError, match="coordinate NaN m"):
+        cell_indices(np.array([[0.0, np.nan]]), 0.1)
+
+
+def test_frame_indices_are_integers_as_for_a_list():
+    drive = SyntheticDrive(small_config(seed=3, frames=2))
+    with pytest.raises(TypeError):
+        drive[1.0]  # type: ignore[index]
+    with pytest.raises(IndexError, match="frame index 2 out of range for a drive of 2 frames"):
+        drive[2]
+    assert drive[np.int64(-1)].index == drive[1].index == 1
