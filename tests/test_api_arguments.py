@@ -1,12 +1,16 @@
 """The typed Python API refuses what it would misread, naming the argument: counts and class
 counts that are not integers, negative seeds, non-callable sources, short poses, and frame
-indices that are not integers (as a list does)."""
+indices that are not integers (as a list does); the top-level names resolve, and one that needs
+a missing extra says which."""
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 import pytest
 
+import uplam
 from simulation_support import small_config
 from uplam import UplamConfig
 from uplam.geometry import GridWindow, cell_indices, transform_points_se2
@@ -71,3 +75,18 @@ def test_frame_indices_are_integers_as_for_a_list():
     with pytest.raises(IndexError, match="frame index 2 out of range for a drive of 2 frames"):
         drive[2]
     assert drive[np.int64(-1)].index == drive[1].index == 1
+
+
+def test_every_public_name_resolves():
+    for name in uplam.__all__:
+        assert getattr(uplam, name) is not None, name
+
+
+def test_a_name_of_a_missing_extra_says_which_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)  # as if torch were not installed
+    for module in [m for m in sys.modules if m.startswith("uplam.perception")]:
+        monkeypatch.delitem(sys.modules, module)
+    for attribute in ("EvidentialSegmenter", "perception"):  # re-imported below, restored after
+        monkeypatch.delitem(vars(uplam), attribute, raising=False)
+    with pytest.raises(ModuleNotFoundError, match=r"needs the torch extra .*'uplam\[torch\]'"):
+        _ = uplam.EvidentialSegmenter

@@ -40,10 +40,15 @@ def test_cell_indices_match_numpy_floor(points, resolution):
 def test_large_input_uses_parallel_path_identically():
     rng = np.random.default_rng(0)
     pts = rng.uniform(-100, 100, size=(200_000, 2))
-    np.testing.assert_allclose(
-        transform_points_se2(pts, (1.0, 2.0, 0.3)), se2_reference(pts, 1.0, 2.0, 0.3)
-    )
-    np.testing.assert_array_equal(cell_indices(pts, 0.1), np.floor(pts / 0.1).astype(np.int64))
+    moved = transform_points_se2(pts, (1.0, 2.0, 0.3))
+    cells = cell_indices(pts, 0.1)
+    # 1000-point pieces stay below the kernels' parallel threshold: bit-identical results
+    pieces = np.split(pts, 200)
+    serial_moved = np.concatenate([transform_points_se2(p, (1.0, 2.0, 0.3)) for p in pieces])
+    np.testing.assert_array_equal(moved, serial_moved)
+    np.testing.assert_array_equal(cells, np.concatenate([cell_indices(p, 0.1) for p in pieces]))
+    np.testing.assert_allclose(moved, se2_reference(pts, 1.0, 2.0, 0.3), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(cells, np.floor(pts / 0.1).astype(np.int64))
 
 
 def test_negative_coordinates_floor_not_truncate():

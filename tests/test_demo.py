@@ -18,6 +18,10 @@ THINGS = {"sign", "light"}
 ERRORS = {"trans", "lat", "long", "yaw_deg"}
 
 
+# the quick demo takes 30-60 s on 2 cores; every test here reads its outputs
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")

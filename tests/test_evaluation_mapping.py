@@ -247,11 +247,11 @@ def test_map_ground_truth_and_taxonomy_of_other_classes_are_refused():
     three = ClassTaxonomy.from_specs(
         [("drivable", (0, 0, 0), False), ("marking", (1, 1, 1), False), ("sign", (2, 2, 2), True)]
     )
-    with pytest.raises(ValueError, match="predicted: class id 3, but there are 3 classes"):
+    with pytest.raises(ValueError, match="predicted: class id 3 on an evaluated cell"):
         evaluate_map(perfect_layers(gt), gt.window, gt.landmarks, gt, three)
     no_light = perfect_layers(gt)
     no_light.classes[no_light.classes == LIGHT] = 0
-    with pytest.raises(ValueError, match="ground_truth: class id 3, but there are 3 classes"):
+    with pytest.raises(ValueError, match="ground_truth: class id 3 on an evaluated cell"):
         evaluate_map(no_light, gt.window, gt.landmarks, gt, three)
     layers = perfect_layers(gt)
     layers.classes[0, 0] = 7

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mapping_helpers import TinyDriveLoader
-from uplam import mapping
+from uplam import mapping, simulation
 from uplam.classes import VOID_ID
 from uplam.cli import app
 from uplam.config import UplamConfig
@@ -143,9 +143,6 @@ def test_localize_records_its_seeds_and_refuses_maps_it_cannot_use(tmp_path, map
 
 @pytest.fixture(scope="module")
 def drive_and_map():
-    simulation = pytest.importorskip(
-        "uplam.simulation", reason="the simulator (issue 4) is not on this branch yet"
-    )
     cfg = UplamConfig().with_overrides([f"simulation.drive.num_frames={FRAMES}"])
     drive = simulation.SyntheticDrive(cfg)
     frames = [drive[i] for i in range(len(drive))]
@@ -196,10 +193,8 @@ def test_localizer_with_local_maps_from_build_local_map(drive_and_map):
         assert np.abs(run.errors.lateral[10:]).mean() < 0.1
 
 
+@pytest.mark.slow
 def test_simulate_map_localize_on_the_command_line(tmp_path):
-    simulation = pytest.importorskip(
-        "uplam.simulation", reason="the simulator (issue 4) is not on this branch yet"
-    )
     runner = CliRunner()
     data, maps, out = tmp_path / "drive", tmp_path / "map", tmp_path / "loc"
     r = runner.invoke(app, ["simulate", "--out", str(data), "--frames", "20"])

@@ -83,7 +83,8 @@ def test_cells_are_grouped_by_tile(sign_map, tmp_path):
     max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(fraction=st.floats(0.0, 0.999))
-def test_truncated_file_raises_and_a_failed_save_keeps_the_old_file(sign_map, tmp_path, fraction):
+def test_truncated_file_raises(sign_map, tmp_path, fraction):
+    # that a failed save keeps the old file: test_interrupted_write_keeps_the_old_file
     path = tmp_path / "map.npz"
     sign_map.save(path)
     good = path.read_bytes()
@@ -91,25 +92,7 @@ def test_truncated_file_raises_and_a_failed_save_keeps_the_old_file(sign_map, tm
     bad.write_bytes(good[: int(len(good) * fraction)])
     with pytest.raises(MapFormatError, match=r"truncated|corrupt|not a"):
         PanopticMap.load(bad)
-
-    class BoomError(RuntimeError):
-        pass
-
-    import uplam.mapping.map_file as mf
-
-    original = mf.map_header
-
-    def exploding_header(*args):
-        raise BoomError("disk full")
-
-    mf.map_header = exploding_header
-    try:
-        with pytest.raises(BoomError):
-            sign_map.save(path)
-    finally:
-        mf.map_header = original
     assert path.read_bytes() == good
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
 def test_interrupted_write_keeps_the_old_file(sign_map, tmp_path, monkeypatch):

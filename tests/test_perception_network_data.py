@@ -224,7 +224,7 @@ def test_auroc_matches_pairwise_reference():
     assert np.isnan(auroc(np.ones(3), np.zeros(3, bool)))
 
 
-def test_segmentation_meter_against_references():
+def test_segmentation_meter_against_pixel_counts_and_the_metric_functions():
     rng = np.random.default_rng(2)
     k = 4
     meter = SegmentationMeter(k)
@@ -236,9 +236,16 @@ def test_segmentation_meter_against_references():
         meter.update(pred, u, gt)
         preds.append(pred), gts.append(gt), us.append(u)
     pred, gt, u = np.concatenate(preds), np.concatenate(gts), np.concatenate(us)
-    ref = semantic_iou(pred, gt, gt != IGNORE_ID, k)
-    np.testing.assert_allclose(meter.iou(), ref.iou)
-    assert meter.miou() == pytest.approx(ref.miou)
+    # IoU counted here from the pixels, independent of uplam.evaluation
+    scored = gt != IGNORE_ID
+    iou = []
+    for c in range(k):
+        hit, truth = pred[scored] == c, gt[scored] == c
+        union = np.count_nonzero(hit | truth)
+        iou.append(np.count_nonzero(hit & truth) / union if union else np.nan)
+    np.testing.assert_allclose(meter.iou(), iou)
+    assert meter.miou() == pytest.approx(np.nanmean(iou))
+    assert meter.miou() == pytest.approx(semantic_iou(pred, gt, scored, k).miou)
     sel = (gt != IGNORE_ID) & (pred != VOID_ID)
     wrong = pred[sel] != gt[sel]
     assert meter.error_auroc() == pytest.approx(auroc(u[sel], wrong), abs=1e-3)

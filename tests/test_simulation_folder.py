@@ -226,6 +226,11 @@ def test_parallel_export_writes_the_same_bytes(written, tmp_path):
         small_config(seed=3, frames=3), tmp_path / "par", workers=2, progress=seen.append
     )
     assert sorted(seen) == [0, 1, 2]
+
+    def files(root):
+        return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+
+    assert files(out) == files(written)
     for path in sorted(p for p in written.rglob("*") if p.is_file()):
         rel = path.relative_to(written)
         if rel.name == "meta.json":

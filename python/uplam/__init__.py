@@ -52,6 +52,15 @@ _LAZY_ATTRIBUTES: dict[str, str] = {
     "EvidentialSegmenter": "uplam.perception.inference",
 }
 
+# optional dependencies -> the extra that installs them
+_EXTRA_OF_MODULE = {
+    "torch": "torch",
+    "safetensors": "torch",
+    "dask": "dask",
+    "distributed": "dask",
+    "zarr": "dask",
+}
+
 if TYPE_CHECKING:
     from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy, SemanticClass
     from uplam.config import UplamConfig, load_config
@@ -128,7 +137,17 @@ def __getattr__(name: str) -> Any:
     module_name = _LAZY_ATTRIBUTES.get(name)
     if module_name is None:
         raise AttributeError(f"module 'uplam' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module_name), name)
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        extra = _EXTRA_OF_MODULE.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        raise ModuleNotFoundError(
+            f"uplam.{name} needs the {extra} extra ({exc}); pip install 'uplam[{extra}]'",
+            name=exc.name,
+        ) from exc
+    value = getattr(module, name)
     globals()[name] = value
     return value
 

@@ -32,8 +32,8 @@ def semantic_iou(
 
     predicted, ground_truth: (ny, nx) uint8 class ids (``VOID_ID`` = background/void, never a
     class of its own); evaluate: (ny, nx) bool. A predicted class on a ground-truth void cell is
-    a false positive of that class. A class id >= num_classes other than ``VOID_ID`` raises
-    ValueError (map, ground truth and taxonomy of different classes).
+    a false positive of that class. A class id >= num_classes other than ``VOID_ID`` on an
+    evaluated cell raises ValueError (map, ground truth and taxonomy of different classes).
     """
     pred = np.asarray(predicted)
     gt = np.asarray(ground_truth)
@@ -44,11 +44,11 @@ def semantic_iou(
             f"({pred.shape}, {gt.shape}, {mask.shape})"
         )
     p, g = pred[mask], gt[mask]
-    for name, ids in (("predicted", pred), ("ground_truth", gt)):
+    for name, ids in (("predicted", p), ("ground_truth", g)):
         stray = ids[(ids >= num_classes) & (ids != VOID_ID)]
         if stray.size:
             raise ValueError(
-                f"{name}: class id {int(stray.min())}, but there are "
+                f"{name}: class id {int(stray.min())} on an evaluated cell, but there are "
                 f"{num_classes} classes (ids 0..{num_classes - 1}, {VOID_ID} = void): "
                 "map, ground truth and taxonomy must have the same classes"
             )

@@ -35,7 +35,8 @@ class FrameReport:
     """What one frame contributed.
 
     association: per-category point counts (:class:`AssociationCounts`); integrated: points
-    that updated a cell; invalid: associated points the grid rejected (non-finite values);
+    that updated a cell; invalid: associated points the grid rejected (no cell index within
+    int64 at the world position, or non-finite values);
     saturated: points dropped because their cell was full; new_cells: cells observed for the
     first time; instances: landmark instances kept after filtering; instances_dropped:
     instances with too few points after outlier rejection.
