@@ -289,6 +289,9 @@ class PanopticMap:
 
     # combining ------------------------------------------------------------------------------
     def copy(self) -> PanopticMap:
+        """An independent map with the same cells and landmarks (the grid is copied; the
+        landmark arrays are read-only and shared). Maps have no ``==``: compare
+        ``a.raw_cells().equals(b.raw_cells())`` and the landmark tables."""
         return PanopticMap(
             self._grid.copy(),
             self._taxonomy,
@@ -346,7 +349,8 @@ class PanopticMap:
 
     # files ----------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
-        """Write the map file (atomic; format in docs/map-format.md). Returns the path."""
+        """Write the map file (atomic; format in docs/map-format.md), creating missing
+        parent folders. Returns the path."""
         from uplam.mapping.map_file import save_map
 
         return save_map(self, path)
