@@ -65,8 +65,34 @@ class ClassTaxonomy:
     @classmethod
     def from_records(cls, records: Iterable[Mapping[str, Any]]) -> ClassTaxonomy:
         """Build from JSON records ``{"name", "color", "is_thing"}`` (as :meth:`to_records`
-        writes them; an ``id`` key is ignored: ids follow the order)."""
-        return cls.from_specs((str(r["name"]), r["color"], r["is_thing"]) for r in records)
+        writes them; an ``id`` key is ignored: ids follow the order). A record of other
+        types (a name that is no text, a colour that is not three integers 0-255, an
+        ``is_thing`` that is not true / false) raises ValueError naming the record."""
+        if isinstance(records, str | bytes) or not isinstance(records, Iterable):
+            raise ValueError(f"taxonomy: expected a list of class records, got {records!r:.80}")
+        specs = []
+        for i, r in enumerate(records):
+            if not isinstance(r, Mapping):
+                raise ValueError(f"taxonomy record {i}: expected an object, got {r!r:.80}")
+            name, color, thing = r["name"], r["color"], r["is_thing"]
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"taxonomy record {i}: name must be non-empty text, got {name!r}")
+            if (
+                not isinstance(color, list | tuple)
+                or len(color) != 3
+                or not all(isinstance(c, int) and not isinstance(c, bool) for c in color)
+                or not all(0 <= c <= 255 for c in color)
+            ):
+                raise ValueError(
+                    f"taxonomy record {i} ({name}): color must be [r, g, b], integers 0-255, "
+                    f"got {color!r:.80}"
+                )
+            if not isinstance(thing, bool):
+                raise ValueError(
+                    f"taxonomy record {i} ({name}): is_thing must be true or false, got {thing!r}"
+                )
+            specs.append((name, color, thing))
+        return cls.from_specs(specs)
 
     def to_records(self, *, with_ids: bool = False) -> list[dict[str, Any]]:
         """JSON-ready records ``{"name", "color", "is_thing"}`` in id order; ``with_ids`` puts

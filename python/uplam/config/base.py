@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import reprlib
 from collections.abc import Iterable
 from pathlib import Path
 from types import NoneType
@@ -19,12 +20,22 @@ class ConfigError(ValueError):
     """A configuration file or override is malformed or fails validation."""
 
 
+def _short_repr(value: Any) -> str:
+    """repr cut to a few items and levels: YAML aliases share one object however often a
+    document names it, and a full repr of 400 bytes of nested aliases runs to gigabytes."""
+    short = reprlib.Repr()
+    short.maxlevel, short.maxstring, short.maxother = 3, 80, 80
+    short.maxlist = short.maxtuple = short.maxdict = short.maxset = 8
+    text = short.repr(value)
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
 def describe_validation_error(exc: ValidationError) -> str:
     """One line per failed field: ``section.key: message (got value)``."""
     lines = []
     for err in exc.errors(include_url=False):
         where = ".".join(str(part) for part in err["loc"]) or "(top level)"
-        got = f" (got {err['input']!r})" if err["type"] != "missing" else ""
+        got = f" (got {_short_repr(err['input'])})" if err["type"] != "missing" else ""
         lines.append(f"{where}: {err['msg']}{got}")
     return "; ".join(lines)
 
@@ -37,6 +48,9 @@ class _UniqueKeyLoader(yaml.SafeLoader):
         seen: set[Any] = set()
         for key_node, _ in node.value:
             key = self.construct_object(key_node, deep=deep)
+            if not isinstance(key, str | int | float | bool | None):
+                text = f"a key must be a name, got a {type(key).__name__}"
+                raise yaml.constructor.ConstructorError(None, None, text, key_node.start_mark)
             if key in seen:
                 raise yaml.constructor.ConstructorError(
                     None, None, f"key {key!r} is given twice", key_node.start_mark
@@ -103,7 +117,12 @@ class ConfigModel(BaseModel):
             raise ConfigError(f"{p}: cannot read ({exc.strerror or exc})") from None
         except yaml.YAMLError as exc:
             raise ConfigError(f"{p}: not valid YAML ({exc})") from exc
-        return cls.from_data(data or {}, source=str(p))
+        except (ValueError, RecursionError) as exc:
+            # e.g. an integer of more than 4300 digits, or brackets nested thousands deep
+            reason = f"{type(exc).__name__}: {exc}"
+            raise ConfigError(f"{p}: not a usable YAML file ({reason})") from None
+        # an empty file (or one of comments only) is the defaults; any other non-mapping is refused
+        return cls.from_data({} if data is None else data, source=str(p))
 
     @classmethod
     def from_data(cls: type[ModelT], data: Any, source: str = "config") -> ModelT:

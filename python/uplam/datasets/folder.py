@@ -27,7 +27,6 @@ import csv
 import io
 import json
 import shutil
-import zipfile
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -38,8 +37,8 @@ from typing import Any, ClassVar
 import numpy as np
 from PIL import Image
 
-from uplam._validation import as_array, as_pose, sequence_index
-from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
+from uplam._validation import as_array, as_integer, as_pose, sequence_index
+from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy
 from uplam.data import (
     Calibration,
     CameraCalibration,
@@ -53,6 +52,7 @@ from uplam.data import (
 )
 from uplam.geometry import GridWindow
 from uplam.io import atomic_write_bytes, atomic_write_text
+from uplam.io.npz import NpzError, read_npz
 
 FORMAT_NAME = "uplam-drive"
 FORMAT_VERSION = 1
@@ -93,34 +93,33 @@ def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
 def _read_png(path: Path, mode: str, shape: tuple[int, ...]) -> np.ndarray:
     try:
         with Image.open(path) as img:
-            img.load()
+            # the header's size and mode first: decoding a wrong 12000 x 12000 image to
+            # refuse it afterwards would cost 430 MB
+            if (img.height, img.width) != shape[:2]:
+                raise DriveFormatError(
+                    f"{path}: expected image shape {shape}, got {img.height} x {img.width}"
+                )
             if img.mode != mode:
                 raise DriveFormatError(f"{path}: expected a {mode} PNG, got mode {img.mode}")
+            img.load()
             arr = np.asarray(img)
     except FileNotFoundError:
         raise DriveFormatError(f"{path}: file is missing") from None
     except DriveFormatError:
         raise
-    except (OSError, ValueError, SyntaxError) as exc:
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise DriveFormatError(f"{path}: not a readable PNG ({exc})") from exc
     if arr.shape != shape:
         raise DriveFormatError(f"{path}: expected image shape {shape}, got {arr.shape}")
     return arr
 
 
-def _read_npz(path: Path) -> dict[str, np.ndarray]:
+def _read_npz(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The members ``names`` that the archive has (other members are not read)."""
     try:
-        if not zipfile.is_zipfile(path):
-            # np.load would try it as a pickle and suggest allow_pickle=True
-            raise DriveFormatError(f"{path}: not a readable .npz archive (not a ZIP file)")
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except FileNotFoundError:
-        raise DriveFormatError(f"{path}: file is missing") from None
-    except DriveFormatError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise DriveFormatError(f"{path}: not a readable .npz archive ({exc})") from exc
+        return read_npz(path, names)
+    except NpzError as exc:
+        raise DriveFormatError(str(exc)) from exc
 
 
 def _taxonomy_from_json(data: Any, source: Path) -> ClassTaxonomy:
@@ -487,24 +486,28 @@ class FolderDataset:
             raise DriveFormatError(
                 f"{meta_path}: file is missing (not an uplam drive, or an unfinished write)"
             ) from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             raise DriveFormatError(f"{meta_path}: not valid JSON ({exc})") from exc
         if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
             raise DriveFormatError(f"{meta_path}: 'format' must be {FORMAT_NAME!r}")
         version = meta.get("version")
-        if not isinstance(version, int) or version > FORMAT_VERSION or version < 1:
+        if (
+            not isinstance(version, int)
+            or isinstance(version, bool)
+            or not 1 <= version <= FORMAT_VERSION
+        ):
             raise DriveFormatError(
                 f"{meta_path}: unsupported version {version!r} "
                 f"(this uplam reads 1..{FORMAT_VERSION})"
             )
         try:
-            self.num_frames = int(meta["num_frames"])
+            self.num_frames = as_integer(meta["num_frames"], "num_frames")
             self.calibration = Calibration.from_dict(meta["calibration"])
             self.lidar_columns = tuple(str(c) for c in meta["lidar"]["columns"])
             lidar_dtype = meta["lidar"].get("dtype", "float32")
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise DriveFormatError(f"{meta_path}: missing or invalid field ({exc})") from exc
-        if lidar_dtype not in LIDAR_DTYPES:
+        if not isinstance(lidar_dtype, str) or lidar_dtype not in LIDAR_DTYPES:
             raise DriveFormatError(
                 f"{meta_path}: lidar dtype {lidar_dtype!r} is not supported "
                 f"(expected one of {', '.join(LIDAR_DTYPES)})"
@@ -522,7 +525,9 @@ class FolderDataset:
                 "T_vehicle_lidar as the identity and each T_cam_lidar as camera <- vehicle"
             )
         listed = meta.get("cameras")
-        if listed is not None and list(listed) != list(self.calibration.camera_names):
+        if listed is not None and (
+            not isinstance(listed, list) or listed != list(self.calibration.camera_names)
+        ):
             raise DriveFormatError(
                 f"{meta_path}: cameras {listed!r} differ from the calibrated cameras "
                 f"{list(self.calibration.camera_names)!r}"
@@ -610,7 +615,7 @@ class FolderDataset:
         path = self.path / "perception" / camera / f"{frame_name(i)}.npz"
         if not path.exists():
             return None
-        data = _read_npz(path)
+        data = _read_npz(path, ("logits", "alpha", "valid", "instance"))
         shape = (cam.height, cam.width)
         valid = data.get("valid")
         instance = data.get("instance")
@@ -708,11 +713,21 @@ class FolderDataset:
         map_path = folder / "map.npz"
         if not map_path.exists():
             return None
-        data = _read_npz(map_path)
+        data = _read_npz(map_path, ("window", "resolution", "classes", "instances", "known"))
         try:
             ix0, iy0, nx, ny = (int(v) for v in data["window"])
             window = GridWindow(ix0, iy0, nx, ny, float(data["resolution"]))
             landmarks = self._read_landmarks(folder / "landmarks.csv")
+            k = self.taxonomy.num_classes
+            classes = np.asarray(data["classes"])
+            stray = classes[(classes >= k) & (classes != VOID_ID)]
+            if stray.size:
+                raise ValueError(
+                    f"classes: class id {int(stray.min())}, the drive's taxonomy has {k} classes "
+                    f"(ids 0..{k - 1}, {VOID_ID} = background)"
+                )
+            if np.asarray(data["instances"]).min(initial=0) < 0:
+                raise ValueError("instances: ids must be >= 0 (0 = none)")
             return GroundTruthMap(
                 window=window,
                 classes=data["classes"],
@@ -739,5 +754,6 @@ class FolderDataset:
                 ).reshape(-1, 3),
                 observations=np.array([int(r["observations"]) for r in rows], dtype=np.int64),
             )
-        except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError, csv.Error) as exc:
+            # OverflowError: an id beyond int64 or a class id beyond uint8
             raise DriveFormatError(f"{path}: invalid landmark table ({exc})") from exc

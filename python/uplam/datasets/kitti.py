@@ -135,6 +135,8 @@ class KittiCalibration:
             if f"P_rect_0{i}" in cam:
                 P_rect[name] = _field(cam, f"P_rect_0{i}", 12, cam_path).reshape(3, 4)
                 w, h = _field(cam, f"S_rect_0{i}", 2, cam_path)
+                if not (np.isfinite([w, h]).all() and w >= 1 and h >= 1):
+                    raise ValueError(f"{cam_path}: S_rect_0{i} must be pixels, got {w} {h}")
                 sizes[name] = (round(w), round(h))
         R_rect = np.eye(4)
         R_rect[:3, :3] = _field(cam, "R_rect_00", 9, cam_path).reshape(3, 3)
@@ -252,6 +254,8 @@ def parse_timestamps(path: str | Path) -> np.ndarray:
             continue
         head, _, frac = text.partition(".")
         try:
+            if frac and not (frac.isascii() and frac.isdigit()):
+                raise ValueError(f"fraction of a second {frac!r} is not digits")
             moment = datetime.strptime(head, "%Y-%m-%d %H:%M:%S")
             fraction = float("0." + frac) if frac else 0.0
         except ValueError as exc:
@@ -334,8 +338,12 @@ class KittiRawDataset:
 
         cams = {}
         for cam in self.camera_names:
-            with Image.open(self.image_files[cam][0]) as img:
-                width, height = img.size
+            first = self.image_files[cam][0]
+            try:
+                with Image.open(first) as img:
+                    width, height = img.size
+            except (OSError, Image.DecompressionBombError) as exc:
+                raise ValueError(f"{first}: cannot read the image ({exc})") from exc
             cams[cam] = self.kitti_calibration.camera(cam, width=width, height=height)
         self.calibration = Calibration(
             cameras=cams, T_vehicle_lidar=self.kitti_calibration.T_vehicle_lidar
@@ -387,10 +395,16 @@ class KittiRawDataset:
     def load_image(self, index: int, camera: str = "image_02") -> np.ndarray:
         """(H, W, 3) uint8 RGB image ``index`` of ``camera``."""
         path = self.image_files[camera][self._check_index(index)]
+        expected = self.calibration.cameras[camera]
         try:
             with Image.open(path) as img:
+                if img.size != (expected.width, expected.height):
+                    raise ValueError(
+                        f"{path}: image of {img.width} x {img.height} pixels, the drive's "
+                        f"first image is {expected.width} x {expected.height}"
+                    )
                 rgb = np.asarray(img.convert("RGB"), dtype=np.uint8)
-        except OSError as exc:
+        except (OSError, Image.DecompressionBombError) as exc:
             raise ValueError(f"{path}: cannot read the image ({exc})") from exc
         return rgb
 

@@ -19,6 +19,7 @@ on anything wrong, including a truncated or corrupt archive.
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ import numpy as np
 from uplam import __version__
 from uplam.classes import ClassTaxonomy
 from uplam.io.atomic import atomic_write
+from uplam.io.npz import NPZ_READ_ERRORS, NpzError, read_npz
 from uplam.mapping.landmarks import LandmarkData
 from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
 from uplam.mapping.quantization import (
@@ -41,6 +43,10 @@ from uplam.mapping.quantization import (
 MAP_FORMAT = "uplam-panoptic-map"
 MAP_FORMAT_VERSION = 2
 HEADER_NAME = "header.json"
+# the compiled grid's largest tile edge (cells)
+MAX_TILE_SIZE = 1024
+# a header is a few kB (arrays, taxonomy, options); a bigger one is refused unread
+MAX_HEADER_BYTES = 16 << 20
 OLD_VERSION_REASON = (
     "format version 1 holds log-odds sums of float32 softmax probabilities, capped at 16.6 per "
     "measurement (version 2 sums the log-odds computed from the logits); rebuild the map "
@@ -146,14 +152,22 @@ def read_header(path: str | Path) -> dict[str, Any]:
         raise MapFormatError(f"{p}: no such map file")
     try:
         with zipfile.ZipFile(p) as zf:
+            size = zf.getinfo(HEADER_NAME).file_size
+            if size > MAX_HEADER_BYTES:
+                raise MapFormatError(
+                    f"{p}: {HEADER_NAME} holds {size} bytes; a map header is a few kB "
+                    f"(at most {MAX_HEADER_BYTES} are read)"
+                )
             raw = zf.read(HEADER_NAME)
     except KeyError:
         raise MapFormatError(f"{p}: not a uplam map file (no {HEADER_NAME})") from None
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+    except MapFormatError:
+        raise
+    except NPZ_READ_ERRORS as exc:
         raise MapFormatError(f"{p}: not a readable map file, truncated or corrupt ({exc})") from exc
     try:
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise MapFormatError(f"{p}: {HEADER_NAME} is not valid JSON ({exc})") from exc
     if not isinstance(header, dict) or header.get("format") != MAP_FORMAT:
         raise MapFormatError(f"{p}: not a {MAP_FORMAT} file")
@@ -183,8 +197,8 @@ def load_map(path: str | Path) -> PanopticMap:
     header = read_header(p)
     resolution = float(_require(header, "resolution_m", (int, float), p))
     tile_size = int(_require(header, "tile_size_cells", int, p))
-    if tile_size < 1:
-        raise MapFormatError(f"{p}: tile_size_cells must be >= 1, got {tile_size}")
+    if not 1 <= tile_size <= MAX_TILE_SIZE:
+        raise MapFormatError(f"{p}: tile_size_cells must be 1..{MAX_TILE_SIZE}, got {tile_size}")
     k = int(_require(header, "num_classes", int, p))
     landmark_options = header.get("landmarks", {})
     radius = (
@@ -193,7 +207,7 @@ def load_map(path: str | Path) -> PanopticMap:
     if (
         not isinstance(radius, int | float)
         or isinstance(radius, bool)
-        or not np.isfinite(radius)
+        or not math.isfinite(float(radius))
         or radius <= 0
     ):
         raise MapFormatError(f"{p}: header field landmarks.track_radius_m must be a number > 0")
@@ -238,25 +252,23 @@ def load_map(path: str | Path) -> PanopticMap:
                 f"{p}: header lists array {name} as {specs.get(name)!r}, expected "
                 f"{{'dtype': {dtype!r}, 'shape': {list(shape)}}}"
             )
-    arrays: dict[str, np.ndarray] = {}
+    needed = {
+        name: np.dtype(dtype).itemsize * math.prod(shape)
+        for name, (dtype, shape) in expected.items()
+    }
     try:
-        with np.load(p, allow_pickle=False) as npz:
-            for name, (dtype, shape) in expected.items():
-                if name not in npz.files:
-                    raise MapFormatError(f"{p}: array {name} is missing")
-                arr = npz[name]
-                if not isinstance(arr, np.ndarray):
-                    raise MapFormatError(f"{p}: member {name} is not an array")
-                if arr.dtype.str != dtype or arr.shape != shape:
-                    raise MapFormatError(
-                        f"{p}: array {name} has dtype {arr.dtype.str} shape {arr.shape}, "
-                        f"expected {dtype} {shape}"
-                    )
-                arrays[name] = arr
-    except MapFormatError:
-        raise
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
-        raise MapFormatError(f"{p}: corrupt or truncated map file ({exc})") from exc
+        arrays = read_npz(p, expected, min_bytes=needed)
+    except NpzError as exc:
+        raise MapFormatError(str(exc)) from exc
+    for name, (dtype, shape) in expected.items():
+        if name not in arrays:
+            raise MapFormatError(f"{p}: array {name} is missing")
+        arr = arrays[name]
+        if arr.dtype.str != dtype or arr.shape != shape:
+            raise MapFormatError(
+                f"{p}: array {name} has dtype {arr.dtype.str} shape {arr.shape}, "
+                f"expected {dtype} {shape}"
+            )
 
     _check_tiles(p, arrays, tile_size, m)
     raw = RawCells(**{name: arrays[f"cells/{name}"] for name in RAW_FIELDS})

@@ -34,6 +34,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from uplam import __version__
+from uplam._validation import as_integer
 from uplam.classes import ClassTaxonomy
 from uplam.config.training import InstanceGroupingConfig, NetworkConfig, TrainingConfig
 from uplam.io.atomic import atomic_write_bytes
@@ -123,8 +124,8 @@ class CheckpointMeta:
                 normalize_mean=_rgb_triple(data["normalize_mean"], "normalize_mean"),
                 normalize_std=std,
                 training=dict(data.get("training", {})),
-                epoch=int(data.get("epoch", 0)),
-                global_step=int(data.get("global_step", 0)),
+                epoch=as_integer(data.get("epoch", 0), "epoch", minimum=0),
+                global_step=as_integer(data.get("global_step", 0), "global_step", minimum=0),
                 metrics=dict(data.get("metrics", {})),
             )
         except (KeyError, TypeError, ValueError) as exc:
@@ -210,7 +211,7 @@ def _read_safetensors(path: Path, key: str) -> tuple[dict[str, torch.Tensor], di
         tensors = st_load(raw)
         header_len = int.from_bytes(raw[:8], "little")
         header = json.loads(raw[8 : 8 + header_len])
-    except (SafetensorError, ValueError, json.JSONDecodeError, RuntimeError) as exc:
+    except (SafetensorError, ValueError, json.JSONDecodeError, RuntimeError, RecursionError) as exc:
         raise CheckpointError(
             f"{path}: not a readable safetensors file (corrupt or truncated?): {exc}"
         ) from exc
@@ -219,7 +220,7 @@ def _read_safetensors(path: Path, key: str) -> tuple[dict[str, torch.Tensor], di
         raise CheckpointError(f"{path}: safetensors file without uplam metadata ({key!r})")
     try:
         meta = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise CheckpointError(f"{path}: uplam metadata is not valid JSON ({exc})") from exc
     if not isinstance(meta, dict):
         raise CheckpointError(f"{path}: uplam metadata is not a JSON object")

@@ -27,7 +27,6 @@ blended half and half on valid pixels).
 from __future__ import annotations
 
 import io
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +36,7 @@ from PIL import Image
 from uplam.classes import ClassTaxonomy
 from uplam.data.perception_image import PerceptionImage
 from uplam.io.atomic import atomic_write_bytes
+from uplam.io.npz import NpzError, read_npz
 
 FORMAT = "uplam-perception"
 VERSION = 1
@@ -128,13 +128,12 @@ def save_prediction(
 def load_prediction(path: str | Path) -> PerceptionImage:
     """Read a ``<stem>.npz`` of :func:`save_prediction` back into a :class:`PerceptionImage`."""
     p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"prediction file not found: {p}")
     try:
-        with np.load(p, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except FileNotFoundError:
-        raise FileNotFoundError(f"prediction file not found: {p}") from None
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{p}: not a readable uplam perception .npz ({exc})") from exc
+        arrays = read_npz(p, ("format", "version", "alpha", "instance", "valid", "logits"))
+    except NpzError as exc:
+        raise ValueError(f"not a readable uplam perception .npz: {exc}") from exc
     missing = [k for k in ("format", "version", "alpha", "instance", "valid") if k not in arrays]
     if missing:
         raise ValueError(f"{p}: not an uplam perception file (missing {missing})")
