@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uplam.classes import PAPER_TAXONOMY, VOID_ID
 from uplam.data import PerceptionImage
-from uplam.evaluation.perception import PerceptionEvaluator
+from uplam.evaluation.perception import PerceptionEvaluator, _pair_counts
 
 DRIVABLE, MARKING, SIGN, LIGHT = 0, 1, 2, 3
 
@@ -147,3 +149,20 @@ def test_perception_image_and_bad_inputs():
         ev.add(gt, gi, np.full(gt.shape, 1.5), gt, gi)
     with pytest.raises(ValueError, match="uece_bins"):
         PerceptionEvaluator(PAPER_TAXONOMY, uece_bins=0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.integers(0, 2000),
+    st.sampled_from([3, 1000, 2**39, 2**62]),
+    st.integers(0, 2**32 - 1),
+)
+def test_pair_counts_equal_the_row_unique(n, high, seed):
+    rng = np.random.default_rng(seed)
+    a, b = rng.integers(0, high, n), rng.integers(0, high, n)
+    pairs, counts = _pair_counts(a, b)
+    want_pairs, want_counts = np.unique(
+        np.stack([a, b], axis=1).reshape(-1, 2), axis=0, return_counts=True
+    )
+    np.testing.assert_array_equal(pairs.reshape(-1, 2), want_pairs)
+    np.testing.assert_array_equal(counts, want_counts)

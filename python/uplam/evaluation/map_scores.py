@@ -113,14 +113,16 @@ def _class_of_segments(
     """Instance id -> class: from the landmark table, else the majority class of its cells."""
     known = {int(i): int(c) for i, c in zip(table.ids, table.class_ids, strict=True)}
     out: dict[int, int] = {}
-    for seg in np.unique(instances):
+    # the cells of some instance: a few hundred of a town's millions
+    segment_cells = np.asarray(instances) != 0
+    ids = np.asarray(instances)[segment_cells]
+    segment_classes = np.asarray(classes)[segment_cells]
+    for seg in np.unique(ids):
         seg = int(seg)
-        if seg == 0:
-            continue
         if seg in known:
             out[seg] = known[seg]
             continue
-        cls = classes[instances == seg]
+        cls = segment_classes[ids == seg]
         cls = cls[cls != VOID_ID]
         if cls.size:
             out[seg] = int(np.bincount(cls).argmax())

@@ -29,8 +29,8 @@ class PanopticQuality:
 
 
 def _segments(instances: np.ndarray, class_of: Mapping[int, int], class_id: int) -> list[int]:
-    ids = np.unique(instances)
-    return [int(i) for i in ids if i != 0 and class_of.get(int(i)) == class_id]
+    ids = np.unique(instances[instances != 0])  # a town's grid is mostly 0: sort the rest only
+    return [int(i) for i in ids if class_of.get(int(i)) == class_id]
 
 
 def panoptic_quality(

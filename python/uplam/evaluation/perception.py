@@ -95,6 +95,20 @@ def _segment_codes(classes: np.ndarray, instances: np.ndarray, things: np.ndarra
     return np.where(is_thing, np.where(inst > 0, (inst << _INSTANCE_SHIFT) | (cls + 1), 0), codes)
 
 
+def _pair_counts(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct (a, b) pairs of two (N,) int64 arrays of codes >= 0, sorted as rows, and
+    their counts: ``np.unique(np.stack([a, b], 1), axis=0, return_counts=True)``. One int64
+    key a * base + b sorts about a hundred times faster than rows; when the key could
+    overflow, rows."""
+    if a.size == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    base = int(b.max()) + 1
+    if int(a.max()) >= (np.iinfo(np.int64).max - base) // base:
+        return np.unique(np.stack([a, b], axis=1), axis=0, return_counts=True)
+    keys, counts = np.unique(a * base + b, return_counts=True)
+    return np.stack([keys // base, keys % base], axis=1), counts
+
+
 @dataclass
 class PerceptionEvaluator:
     """Accumulates :class:`PerceptionScores` over images; :meth:`add` one image at a time."""
@@ -229,7 +243,7 @@ class PerceptionEvaluator:
         pred_void = dict(zip(p_void_ids.tolist(), p_void_area.tolist(), strict=True))
         gt_area = dict(zip(g_ids.tolist(), g_area.tolist(), strict=True))
         both = (pc > 0) & (gc > 0)
-        pairs, inter = np.unique(np.stack([pc[both], gc[both]], axis=1), axis=0, return_counts=True)
+        pairs, inter = _pair_counts(pc[both], gc[both])
         mask = (1 << _INSTANCE_SHIFT) - 1
         matched_p: set[int] = set()
         matched_g: set[int] = set()
