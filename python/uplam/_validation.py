@@ -94,9 +94,11 @@ def as_pose(value: object, name: str) -> np.ndarray:
 def as_integer(value: object, name: str, *, minimum: int | None = None) -> int:
     """An int (or numpy integer, or an integral float such as 5.0) >= ``minimum``; a bool,
     a string or a fraction raises ValueError naming the argument."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+    if isinstance(value, bool | np.bool_) or not isinstance(
+        value, int | float | np.integer | np.floating
+    ):
         raise ValueError(f"{name}: expected an integer, got {value!r}")
-    if isinstance(value, (float, np.floating)) and not float(value).is_integer():
+    if isinstance(value, float | np.floating) and not float(value).is_integer():
         raise ValueError(f"{name}: expected an integer, got {value!r}")
     out = int(value)
     if minimum is not None and out < minimum:
