@@ -157,6 +157,22 @@ def test_corrupt_checkpoints_raise_clear_errors(tmp_path):
     save_checkpoint(tmp_path / "other.safetensors", tiny_model(), meta)
     with pytest.raises(CheckpointError, match="needs"):
         load_checkpoint(tmp_path / "other.safetensors")
+    # metadata describing the largest network the configuration allows (several GB): refused
+    # from the shapes alone, on the meta device, before any of it is allocated
+    meta.network = NetworkConfig(base_width=512, max_width=2048, num_stages=6, blocks_per_stage=8)
+    save_checkpoint(tmp_path / "huge.safetensors", tiny_model(), meta)
+    with pytest.raises(CheckpointError, match=r"needs|do not fit"):
+        load_checkpoint(tmp_path / "huge.safetensors")
+    # a checkpoint must carry its checksum: without it a flipped weight would load
+    from safetensors import safe_open
+
+    with safe_open(path, "pt") as handle:
+        header = json.loads(handle.metadata()["uplam"])
+        tensors = {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118
+    del header["tensors_sha256"]
+    save_file(tensors, tmp_path / "unchecked.safetensors", metadata={"uplam": json.dumps(header)})
+    with pytest.raises(CheckpointError, match="without its tensors_sha256"):
+        load_checkpoint(tmp_path / "unchecked.safetensors")
 
 
 def test_training_resume_reproduces_an_uninterrupted_run(tmp_path):

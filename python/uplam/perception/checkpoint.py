@@ -238,10 +238,15 @@ def load_checkpoint(
     tensors, header = _read_safetensors(path, META_KEY)
     meta = CheckpointMeta.from_json(header, str(path))
     expected = header.get("tensors_sha256")
-    if expected is not None and tensors_digest(tensors) != expected:
+    if not isinstance(expected, str):
+        raise CheckpointError(f"{path}: metadata without its tensors_sha256 checksum")
+    if tensors_digest(tensors) != expected:
         raise CheckpointError(f"{path}: tensor data does not match its checksum (corrupt file)")
-    model = EvidentialPanopticNet(meta.taxonomy.num_classes, meta.network)
-    own = model.state_dict()
+    # the shapes the metadata's network needs, without allocating it: a metadata field set to
+    # its largest value describes a network of several GB
+    with torch.device("meta"):
+        skeleton = EvidentialPanopticNet(meta.taxonomy.num_classes, meta.network)
+    own = skeleton.state_dict()
     missing = sorted(set(own) - set(tensors))
     unexpected = sorted(set(tensors) - set(own))
     if missing or unexpected:
@@ -255,6 +260,7 @@ def load_checkpoint(
                 f"{path}: tensor {k!r} is {tuple(tensors[k].shape)} {tensors[k].dtype}, the "
                 f"network needs {tuple(v.shape)} {v.dtype}"
             )
+    model = EvidentialPanopticNet(meta.taxonomy.num_classes, meta.network)
     model.load_state_dict(tensors, strict=True)
     model.to(device)
     model.eval()
