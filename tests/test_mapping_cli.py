@@ -356,3 +356,25 @@ def test_refused_runs_leave_no_run_folder_and_keep_latest(drive, tmp_path, monke
     assert bad.exit_code == 2 and not (tmp_path / "new").exists()  # its new parents too
     bad = CliRunner().invoke(app, ["map", str(drive), "--device", "gpu", "--no-progress"])
     assert bad.exit_code == 2 and "--device" in bad.output
+
+
+def test_map_command_takes_the_ros_export_classes_from_the_configuration(drive, tmp_path):
+    def ros_values(out, *sets):
+        args = ["map", str(drive), "--out", str(out), "--no-progress"]
+        for item in sets:
+            args += ["--set", item]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        return set(np.unique(np.asarray(Image.open(out / "map_server.png"))).tolist())
+
+    default = ros_values(tmp_path / "default")
+    assert 254 in default  # drivable and marking cells are free
+    nothing_free = ros_values(tmp_path / "none", "mapping.ros_export.free_classes=[]")
+    assert 254 not in nothing_free and 205 in nothing_free
+    bad = CliRunner().invoke(
+        app,
+        ["map", str(drive), "--out", str(tmp_path / "bad"), "--set",
+         "mapping.ros_export.free_classes=[road]"],
+    )  # fmt: skip
+    assert bad.exit_code == 2 and "unknown class 'road'" in bad.output
+    assert not (tmp_path / "bad").exists()

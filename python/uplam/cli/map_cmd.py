@@ -132,10 +132,10 @@ def _remove_stale(run_dir: Path, names: tuple[str, ...]) -> None:
         (run_dir / name).unlink(missing_ok=True)
 
 
-def _write_map_images(panoptic_map: Any, run_dir: Path, method: str) -> dict[str, Path]:
-    """``panoptic.png``, ``uncertainty.png`` and the ROS map_server pair of ``method``; none (an
-    empty dict, and a warning) when the map has no cells or its window exceeds
-    ``IMAGE_MAX_CELLS``."""
+def _write_map_images(panoptic_map: Any, run_dir: Path, method: str, ros: Any) -> dict[str, Path]:
+    """``panoptic.png``, ``uncertainty.png`` and the ROS map_server pair of ``method`` (``ros``:
+    the ``mapping.ros_export`` section); none (an empty dict, and a warning) when the map has
+    no cells or its window exceeds ``IMAGE_MAX_CELLS``."""
     from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
 
     window = panoptic_map.window()
@@ -158,7 +158,12 @@ def _write_map_images(panoptic_map: Any, run_dir: Path, method: str) -> dict[str
         ),
     }
     files["ros_png"], files["ros_yaml"] = export_ros_map(
-        panoptic_map, run_dir / "map_server.yaml", method
+        panoptic_map,
+        run_dir / "map_server.yaml",
+        method,
+        free_classes=ros.free_classes,
+        occupied_classes=ros.occupied_classes,
+        max_uncertainty=ros.max_uncertainty,
     )
     return files
 
@@ -367,7 +372,7 @@ def map_command(
     chosen = cfg.mapping.method
     files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
     window = panoptic_map.window()
-    files.update(_write_map_images(panoptic_map, run_dir, chosen))
+    files.update(_write_map_images(panoptic_map, run_dir, chosen, cfg.mapping.ros_export))
     files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
     scores = None
     unscored = _why_not_scored(panoptic_map, gt)

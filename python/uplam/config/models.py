@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, NonNegativeInt, field_validator
+from pydantic import Field, NonNegativeInt, field_validator, model_validator
 
 from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
 from uplam.config.base import ConfigModel
@@ -39,12 +39,27 @@ class AssociationConfig(ConfigModel):
     max_range_m: float = Field(40.0, gt=0, description="keep points with |p| <= this range")
 
 
+class RosExportConfig(ConfigModel):
+    """How ``uplam map`` writes its ROS map_server occupancy map (docs/map-format.md)."""
+
+    free_classes: list[str] | None = Field(
+        None, description="classes exported free (254); None: the stuff classes"
+    )
+    occupied_classes: list[str] | None = Field(
+        None, description="classes exported occupied (0); None: the thing classes"
+    )
+    max_uncertainty: float | None = Field(
+        None, ge=0, le=1, description="cells of a higher u~ are exported unknown (205)"
+    )
+
+
 class MappingConfig(ConfigModel):
     """BEV grid and aggregation (SPEC 3)."""
 
     resolution_m: float = Field(0.10, gt=0, description="cell edge length")
     tile_size_cells: int = Field(64, ge=8, le=1024, description="cells per tile edge")
     method: Literal["evidential", "log-odds-softmax", "latest"] = "evidential"
+    ros_export: RosExportConfig = Field(default_factory=RosExportConfig)
 
 
 class LandmarkConfig(ConfigModel):
@@ -146,6 +161,21 @@ class UplamConfig(ConfigModel):
     def _valid_taxonomy(cls, value: list[ClassSpec]) -> list[ClassSpec]:
         ClassTaxonomy.from_specs((c.name, c.color, c.is_thing) for c in value)
         return value
+
+    @model_validator(mode="after")
+    def _ros_export_names_known_classes(self) -> UplamConfig:
+        ros = self.mapping.ros_export
+        names = [c.name for c in self.classes]
+        for field in ("free_classes", "occupied_classes"):
+            unknown = [n for n in getattr(ros, field) or [] if n not in names]
+            if unknown:
+                raise ValueError(
+                    f"mapping.ros_export.{field}: unknown class {unknown[0]!r} "
+                    f"(classes: {', '.join(names)})"
+                )
+        if set(ros.free_classes or []) & set(ros.occupied_classes or []):
+            raise ValueError("mapping.ros_export: free_classes and occupied_classes overlap")
+        return self
 
     def taxonomy(self) -> ClassTaxonomy:
         return ClassTaxonomy.from_specs((c.name, c.color, c.is_thing) for c in self.classes)

@@ -141,7 +141,9 @@ def fleet_map(
     if num_cells <= NPZ_MAX_CELLS:
         panoptic_map = result.open_map()
         files["map"] = panoptic_map.save(run_dir / "map.npz")
-        files.update(_write_map_images(panoptic_map, run_dir, cfg.mapping.method))
+        files.update(
+            _write_map_images(panoptic_map, run_dir, cfg.mapping.method, cfg.mapping.ros_export)
+        )
     else:
         _remove_stale(run_dir, (*IMAGE_NAMES, "map.npz"))
         typer.echo(

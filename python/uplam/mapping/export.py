@@ -122,7 +122,8 @@ def export_ros_map(
         "image": png.name,
         "mode": "trinary",
         "resolution": float(panoptic_map.resolution),
-        "origin": [float(w.ix0 * w.resolution), float(w.iy0 * w.resolution), 0.0],
+        # rounded to the nanometer: -41 * 0.1 would print as -4.1000000000000005
+        "origin": [round(w.ix0 * w.resolution, 9), round(w.iy0 * w.resolution, 9), 0.0],
         "negate": 0,
         "occupied_thresh": 0.65,
         "free_thresh": 0.1,
