@@ -16,7 +16,7 @@ from uplam.geometry import se2_from_se3, se3_from_se2
 from uplam.localization import Localizer, LocalMap, Odometry
 from uplam.localization.localizer import LocalizationRun
 from uplam.localization.synthetic import observe_local_map, straight_road_map
-from uplam.localization.trajectory import kitti_text, read_tum, write_npy, write_tum
+from uplam.localization.trajectory import kitti_text, read_tum, tum_text, write_npy, write_tum
 
 ROAD = straight_road_map(length_m=60)
 
@@ -260,3 +260,12 @@ def test_reference_poses_from_outside_the_dataset(tmp_path, monkeypatch):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["reference_poses"].startswith("file:")
     assert metrics["over_seeds"]["mean"]["mae"]["translational"] < 0.5
+
+
+def test_kitti_text_round_trips_exactly_at_utm_coordinates_and_tum_has_no_negative_zeros():
+    poses = np.stack([se3_from_se2(5_300_000.123456789, 690_000.987654321, 0.0)] * 2)
+    poses[1] = se3_from_se2(5_300_000.0004, -3.0e-13, np.pi / 2)
+    rows = [list(map(float, line.split())) for line in kitti_text(poses).splitlines()]
+    np.testing.assert_array_equal(np.array(rows).reshape(-1, 3, 4), poses[:, :3, :])
+    text = tum_text(np.array([0.0, 0.1]), poses)
+    assert "-0.000" not in text

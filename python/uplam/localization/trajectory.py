@@ -56,15 +56,23 @@ def tum_text(timestamps: np.ndarray, poses: np.ndarray) -> str:
     buf = io.StringIO()
     for ti, pi, qi in zip(t, p, q, strict=True):
         x, y, z = pi[:3, 3]
-        buf.write(
-            f"{ti:.6f} {x:.6f} {y:.6f} {z:.6f} {qi[0]:.9f} {qi[1]:.9f} {qi[2]:.9f} {qi[3]:.9f}\n"
-        )
+        position = " ".join(f"{_no_negative_zero(v, 6):.6f}" for v in (x, y, z))
+        rotation = " ".join(f"{_no_negative_zero(v, 9):.9f}" for v in qi)
+        buf.write(f"{ti:.6f} {position} {rotation}\n")
     return buf.getvalue()
 
 
+def _no_negative_zero(value: float, decimals: int) -> float:
+    """``value`` as it prints with ``decimals``, without the sign of a rounded-away -1e-12."""
+    return round(float(value), decimals) + 0.0
+
+
 def kitti_text(poses: np.ndarray) -> str:
+    """12 numbers per line (row-major 3 x 4 of world <- vehicle), each the shortest text that
+    reads back as the same float64 (10 significant digits lost up to 0.5 mm at UTM
+    coordinates)."""
     p = _check(poses)
-    return "".join(" ".join(f"{v:.9e}" for v in pi[:3].ravel()) + "\n" for pi in p)
+    return "".join(" ".join(repr(float(v) + 0.0) for v in pi[:3].ravel()) + "\n" for pi in p)
 
 
 def write_tum(path: str | Path, timestamps: np.ndarray, poses: np.ndarray) -> None:
