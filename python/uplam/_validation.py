@@ -110,6 +110,8 @@ def as_seed(value: object, name: str) -> np.random.Generator:
     """A ``numpy.random.Generator`` as given, or one seeded with an integer >= 0."""
     if isinstance(value, np.random.Generator):
         return value
+    if isinstance(value, float | np.floating):
+        raise ValueError(f"{name}: expected an integer seed or a numpy Generator, got {value!r}")
     return np.random.default_rng(as_integer(value, name, minimum=0))
 
 

@@ -35,7 +35,9 @@ def describe_validation_error(exc: ValidationError) -> str:
     lines = []
     for err in exc.errors(include_url=False):
         where = ".".join(str(part) for part in err["loc"]) or "(top level)"
-        got = f" (got {_short_repr(err['input'])})" if err["type"] != "missing" else ""
+        # at the top level the input is the whole document: not worth repeating
+        shown = err["type"] != "missing" and bool(err["loc"])
+        got = f" (got {_short_repr(err['input'])})" if shown else ""
         lines.append(f"{where}: {err['msg']}{got}")
     return "; ".join(lines)
 

@@ -4,8 +4,8 @@ A damaged archive fails in many ways below numpy: ``zlib.error`` for a flipped b
 deflated member, ``NotImplementedError`` for a garbled compression method, a tokenizer error
 for a garbled ``.npy`` header, ``MemoryError`` for a header that declares a huge shape.
 :func:`read_npz` turns each of them into one :class:`NpzError` naming the file, reads only the
-members asked for, checks each member's CRC-32 (numpy alone leaves it unchecked, so a
-flipped bit in the data went unnoticed), and never unpickles.
+members asked for, refuses bytes after a member's array, and never unpickles. zipfile checks
+each member's CRC-32 as the read reaches the member's end.
 """
 
 from __future__ import annotations
@@ -72,8 +72,8 @@ def read_npz(
             for name in wanted:
                 with zf.open(members[name]) as member:
                     out[name] = np.lib.format.read_array(member, allow_pickle=False)
-                    # reading on to the end of the member makes zipfile check its CRC-32,
-                    # which numpy, reading exactly the array's bytes, would leave unchecked
+                    # nothing may follow the array (a member of another length than its
+                    # header says is damaged)
                     if member.read(1):
                         raise NpzError(f"{p}: member {name} has bytes after its array")
             return out

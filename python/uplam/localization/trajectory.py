@@ -69,8 +69,8 @@ def _no_negative_zero(value: float, decimals: int) -> float:
 
 def kitti_text(poses: np.ndarray) -> str:
     """12 numbers per line (row-major 3 x 4 of world <- vehicle), each the shortest text that
-    reads back as the same float64 (10 significant digits lost up to 0.5 mm at UTM
-    coordinates)."""
+    reads back as the same float64 (the former ``%.9e``, 10 significant digits, lost up to
+    0.5 mm at UTM coordinates)."""
     p = _check(poses)
     return "".join(" ".join(repr(float(v) + 0.0) for v in pi[:3].ravel()) + "\n" for pi in p)
 
