@@ -16,6 +16,7 @@ from uplam.classes import VOID_ID
 from uplam.cli import app
 from uplam.config import UplamConfig
 from uplam.data import registry
+from uplam.geometry import GridWindow
 from uplam.localization import GlobalMap, Localizer, LocalMap
 
 FRAMES = 30
@@ -38,6 +39,15 @@ def test_adapters_of_a_tiny_drive(tmp_path):
     np.testing.assert_array_equal(g.instances, layers.instances)
     assert set(g.classes_present().tolist()) >= {0, 2}  # road and the sign
     assert g.instances.max() > 0
+    # filled from the observed cells: the dense layers of any window, also one reaching
+    # beyond the map, in every aggregator
+    w = pm.window()
+    for method in ("evidential", "log-odds-softmax", "latest"):
+        for window in (GridWindow(w.ix0 - 7, w.iy0 + 5, w.nx // 2, w.ny + 9, w.resolution), w):
+            g = GlobalMap.from_panoptic_map(pm, method, window)
+            dense = pm.layers(method, window, probabilities=False)
+            np.testing.assert_array_equal(g.classes, dense.classes)
+            np.testing.assert_array_equal(g.instances, dense.instances)
     single = mapping.build_local_map(drive[0])
     local = LocalMap.from_panoptic_map(single, "latest")
     cells = single.cells("latest")

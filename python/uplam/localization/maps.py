@@ -93,17 +93,25 @@ class GlobalMap:
         method: str = "evidential",
         window: GridWindow | None = None,
     ) -> GlobalMap:
-        """The dense layers of a mapping ``PanopticMap`` (``pm.layers(method, window)``).
+        """The classes and instances of a mapping ``PanopticMap`` over ``window`` (those of
+        ``pm.layers(method, window)``).
 
         ``window`` defaults to the map's observed bounding box. Unobserved cells are
-        ``VOID_ID`` and so carry no information.
+        ``VOID_ID`` and so carry no information. The raster is filled from the observed cells
+        (5 bytes per window cell, where the dense layers take 13 before the copy: a long
+        diagonal drive has a bounding box many times its cells).
         """
-        layers = _dense_layers(pm, method, window)
+        win = pm._check_window(window)
+        cells = pm.cells(method, probabilities=False)
+        rows, cols = cells.iy - win.iy0, cells.ix - win.ix0
+        inside = (rows >= 0) & (rows < win.ny) & (cols >= 0) & (cols < win.nx)
+        rows, cols = rows[inside], cols[inside]
+        classes = np.full(win.shape, VOID_ID, np.uint8)
+        instances = np.zeros(win.shape, np.int32)
+        classes[rows, cols] = cells.classes[inside]
+        instances[rows, cols] = cells.instances[inside]
         return cls(
-            window=layers.window,
-            classes=layers.classes,
-            instances=layers.instances,
-            num_classes=pm.taxonomy.num_classes,
+            window=win, classes=classes, instances=instances, num_classes=pm.taxonomy.num_classes
         )
 
     @classmethod
@@ -142,13 +150,6 @@ def _present_classes(classes: np.ndarray) -> np.ndarray:
     counts = np.bincount(classes.ravel(), minlength=256)
     counts[VOID_ID] = 0
     return np.flatnonzero(counts).astype(np.uint8)
-
-
-def _dense_layers(pm: PanopticMap, method: str, window: GridWindow | None) -> Any:
-    try:
-        return pm.layers(method, window, probabilities=False)
-    except TypeError:  # a PanopticMap without the probabilities switch
-        return pm.layers(method, window)
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,7 +229,7 @@ class LocalMap:
     def from_panoptic_map(cls, pm: PanopticMap, method: str = "evidential") -> LocalMap:
         """The observed cells of a single-frame map in the vehicle frame
         (:func:`uplam.mapping.build_local_map`), via ``pm.cells(method)``."""
-        cells = pm.cells(method)
+        cells = pm.cells(method, probabilities=False)
         return cls.from_cells(
             cells.ix, cells.iy, cells.classes, cells.uncertainty, cells.instances, pm.resolution
         )
