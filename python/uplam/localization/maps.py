@@ -97,9 +97,10 @@ class GlobalMap:
         ``pm.layers(method, window)``).
 
         ``window`` defaults to the map's observed bounding box. Unobserved cells are
-        ``VOID_ID`` and so carry no information. The raster is filled from the observed cells
-        (5 bytes per window cell, where the dense layers take 13 before the copy: a long
-        diagonal drive has a bounding box many times its cells).
+        ``VOID_ID`` and so carry no information. The raster is filled from the observed cells,
+        5 bytes per window cell (peak RSS 10.7 bytes per window cell with the packed labels,
+        22.0 through the dense layers): a long diagonal drive has a bounding box many times
+        its cells.
         """
         win = pm._check_window(window)
         cells = pm.cells(method, probabilities=False)
