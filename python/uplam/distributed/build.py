@@ -311,6 +311,9 @@ class _Job:
             for block in blocks
         ]
         results = self.executor.gather(roots, desc="blocks", progress=self.progress)
+        # the partial maps (in this process, or futures pinning them on the workers) are not
+        # needed once every block is merged: let them go before the map is assembled
+        del handles, roots
         self.timings["merge"] = time.perf_counter() - t1
 
         t2 = time.perf_counter()
