@@ -222,3 +222,15 @@ def test_kitti_timestamp_fractions_are_digits(tmp_path):
     path.write_text("2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.1e5\n")
     with pytest.raises(ValueError, match="not a KITTI timestamp"):
         parse_timestamps(path)
+
+
+def test_a_member_with_bytes_after_its_array_is_refused(map_file, tmp_path):
+    path = tmp_path / "trailing.npz"
+    with zipfile.ZipFile(map_file) as zin, zipfile.ZipFile(path, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info.filename)
+            if info.filename == "cells/counts.npy":
+                data += b"\x00" * 8  # one more uint32 pair than the header's shape
+            zout.writestr(info.filename, data)
+    with pytest.raises(MapFormatError, match="member cells/counts has bytes after its array"):
+        PanopticMap.load(path)
