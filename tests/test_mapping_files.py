@@ -15,7 +15,7 @@ from PIL import Image
 from mapping_helpers import sign_scene
 from uplam import VOID_ID
 from uplam.data import Frame
-from uplam.geometry import se3_from_se2
+from uplam.geometry import GridWindow, se3_from_se2
 from uplam.mapping import MapBuilder, MapFormatError, PanopticMap
 from uplam.mapping.export import (
     ROS_FREE,
@@ -288,3 +288,29 @@ def test_from_raw_cells_refuses_lossy_values(sign_map):
         bad = dataclasses.replace(raw, **change)
         with pytest.raises(ValueError, match=next(iter(change))):
             PanopticMap.from_raw_cells(bad, sign_map.taxonomy, sign_map.resolution)
+
+
+@pytest.mark.parametrize("band_rows", [1, 3, 7])
+def test_images_drawn_in_bands_equal_the_whole_window(sign_map, monkeypatch, band_rows):
+    import uplam.mapping.export as export
+
+    w = sign_map.window()
+    windows = [None, GridWindow(w.ix0 - 3, w.iy0 - 5, w.nx + 4, w.ny + 11, w.resolution)]
+    whole = {}
+    monkeypatch.setattr(export, "BAND_ROWS", 10**9)
+    for window in windows:
+        for method in ("evidential", "latest"):
+            whole[window, method] = (
+                panoptic_image(sign_map, method, window),
+                uncertainty_image(sign_map, method, window),
+                ros_occupancy(sign_map, method, window, max_uncertainty=0.5),
+            )
+    monkeypatch.setattr(export, "BAND_ROWS", band_rows)
+    for (window, method), images in whole.items():
+        banded = (
+            panoptic_image(sign_map, method, window),
+            uncertainty_image(sign_map, method, window),
+            ros_occupancy(sign_map, method, window, max_uncertainty=0.5),
+        )
+        for got, want in zip(banded, images, strict=True):
+            np.testing.assert_array_equal(got, want)

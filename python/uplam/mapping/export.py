@@ -20,7 +20,7 @@ largest iy (dense layers are flipped). Pixel = one cell.
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,23 +29,43 @@ import yaml
 from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
 from uplam.io.atomic import atomic_write_bytes, atomic_write_text
-from uplam.mapping.panoptic_map import PanopticMap
+from uplam.mapping.panoptic_map import MapLayers, PanopticMap
 
 ROS_FREE = 254
 ROS_OCCUPIED = 0
 ROS_UNKNOWN = 205
 
 
-def _flip(arr: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(arr[::-1])
+# rows of the window drawn at a time: a band's dense layers (13 bytes per cell) and its
+# temporaries exist only while it is drawn, so a large window costs about its image
+BAND_ROWS = 512
+
+
+def _render_bands(
+    panoptic_map: PanopticMap,
+    method: str,
+    window: GridWindow | None,
+    channels: int,
+    render: Callable[[MapLayers], np.ndarray],
+) -> np.ndarray:
+    """(ny, nx) or (ny, nx, channels) uint8 image of ``window``, +y up, drawn band by band:
+    ``render`` turns one band's layers (row = iy - band iy0) into its pixels."""
+    w = panoptic_map._check_window(window)
+    out = np.empty((w.ny, w.nx, channels) if channels else (w.ny, w.nx), np.uint8)
+    for start in range(0, w.ny, BAND_ROWS):
+        rows = min(BAND_ROWS, w.ny - start)
+        band = GridWindow(w.ix0, w.iy0 + start, w.nx, rows, w.resolution)
+        top = w.ny - start - rows  # window rows start .. start + rows - 1, flipped
+        out[top : top + rows] = render(panoptic_map.layers(method, band, probabilities=False))[::-1]
+    return out
 
 
 def panoptic_image(
     panoptic_map: PanopticMap, method: str = "evidential", window: GridWindow | None = None
 ) -> np.ndarray:
     """(ny, nx, 3) uint8 RGB of the class layer, +y up."""
-    layers = panoptic_map.layers(method, window, probabilities=False)
-    return _flip(panoptic_map.taxonomy.colorize(layers.classes))
+    colorize = panoptic_map.taxonomy.colorize
+    return _render_bands(panoptic_map, method, window, 3, lambda band: colorize(band.classes))
 
 
 def uncertainty_image(
@@ -54,12 +74,14 @@ def uncertainty_image(
     """(ny, nx, 3) uint8 RGB of the uncertainty layer (viridis), unobserved white, +y up."""
     from matplotlib import colormaps
 
-    layers = panoptic_map.layers(method, window, probabilities=False)
     lut = (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).round().astype(np.uint8)
-    idx = np.clip(np.rint(layers.uncertainty * 255), 0, 255).astype(np.uint8)
-    rgb = lut[idx]
-    rgb[~layers.observed] = 255
-    return _flip(rgb)
+
+    def render(band: MapLayers) -> np.ndarray:
+        rgb = lut[np.clip(np.rint(band.uncertainty * 255), 0, 255).astype(np.uint8)]
+        rgb[~band.observed] = 255
+        return rgb
+
+    return _render_bands(panoptic_map, method, window, 3, render)
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -93,14 +115,17 @@ def ros_occupancy(
     )
     if set(free) & set(occ):
         raise ValueError("free_classes and occupied_classes overlap")
-    layers = panoptic_map.layers(method, window, probabilities=False)
-    img = np.full(layers.classes.shape, ROS_UNKNOWN, np.uint8)
-    known = layers.classes != VOID_ID
-    if max_uncertainty is not None:
-        known &= layers.uncertainty <= max_uncertainty
-    img[known & np.isin(layers.classes, free)] = ROS_FREE
-    img[known & np.isin(layers.classes, occ)] = ROS_OCCUPIED
-    return _flip(img)
+
+    def render(band: MapLayers) -> np.ndarray:
+        img = np.full(band.classes.shape, ROS_UNKNOWN, np.uint8)
+        known = band.classes != VOID_ID
+        if max_uncertainty is not None:
+            known &= band.uncertainty <= max_uncertainty
+        img[known & np.isin(band.classes, free)] = ROS_FREE
+        img[known & np.isin(band.classes, occ)] = ROS_OCCUPIED
+        return img
+
+    return _render_bands(panoptic_map, method, window, 0, render)
 
 
 def export_ros_map(
