@@ -66,8 +66,9 @@ class ClassTaxonomy:
     def from_records(cls, records: Iterable[Mapping[str, Any]]) -> ClassTaxonomy:
         """Build from JSON records ``{"name", "color", "is_thing"}`` (as :meth:`to_records`
         writes them; an ``id`` key is ignored: ids follow the order). A record of other
-        types (a name that is no text, a colour that is not three integers 0-255, an
-        ``is_thing`` that is not true / false) raises ValueError naming the record."""
+        types (a name that is no text, a colour that is not three integers, an ``is_thing``
+        that is not true / false) raises ValueError naming the record; the colour's range is
+        the taxonomy's own check."""
         if isinstance(records, str | bytes) or not isinstance(records, Iterable):
             raise ValueError(f"taxonomy: expected a list of class records, got {records!r:.80}")
         specs = []
@@ -81,10 +82,9 @@ class ClassTaxonomy:
                 not isinstance(color, list | tuple)
                 or len(color) != 3
                 or not all(isinstance(c, int) and not isinstance(c, bool) for c in color)
-                or not all(0 <= c <= 255 for c in color)
             ):
                 raise ValueError(
-                    f"taxonomy record {i} ({name}): color must be [r, g, b], integers 0-255, "
+                    f"taxonomy record {i} ({name}): color must be [r, g, b], three integers, "
                     f"got {color!r:.80}"
                 )
             if not isinstance(thing, bool):

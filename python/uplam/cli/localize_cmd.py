@@ -16,6 +16,7 @@ from uplam.cli.options import (
     OverridesOption,
     check_device_name,
     error_text,
+    refused,
 )
 from uplam.config import ConfigError, load_config
 
@@ -124,14 +125,12 @@ def localize(
                 update={"localization": ablation_config(ablation, cfg.localization)}
             )
     except (ConfigError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=2) from None
+        raise refused(exc) from None
     if out is not None:
         try:
             check_output_dir(out)  # before the runs, so that a bad --out costs nothing
         except OutputFolderError as exc:
-            typer.echo(f"error: --out: {exc}", err=True)
-            raise typer.Exit(code=2) from None
+            raise refused(exc) from None
 
     try:
         check_device_name(device)
@@ -156,8 +155,7 @@ def localize(
             increments = planar_increments(resolve_poses(odometry, ds, None, progress=progress))
         localizer = Localizer(global_map, cfg, perception=per)
     except (FileNotFoundError, KeyError, ValueError, ImportError) as exc:
-        typer.echo(f"error: {error_text(exc)}", err=True)
-        raise typer.Exit(code=2) from None
+        raise refused(exc) from None
     try:
         runs = localizer.run(
             ds,
@@ -174,8 +172,7 @@ def localize(
         root = cfg.run.results_dir
         run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
     except OutputFolderError as exc:
-        typer.echo(f"error: --out: {exc}", err=True)
-        raise typer.Exit(code=2) from None
+        raise refused(exc) from None
     cfg.save_yaml(run_dir / "config.yaml")
     per_seed = {}
     for run in runs:
