@@ -46,13 +46,14 @@ def reference_scores(
     }
     for px, py, yaw in particles:
         # The kernel's placement: rotation in float32 (cos / sin from the C library, as Rust's
-        # f64::cos), the particle's offset in cells split into an exact integer part and a
-        # float32 fraction; the same operations in the same order give the same bits.
+        # f64::cos), the particle's position in cells split into an exact integer part (minus
+        # the window origin) and a float32 fraction; the same operations in the same order
+        # give the same bits.
         c, s = np.float32(math.cos(yaw)), np.float32(math.sin(yaw))
-        ox, oy = px / res - ix0, py / res - iy0
-        fx, fy = np.float32(ox - math.floor(ox)), np.float32(oy - math.floor(oy))
-        col = np.floor(c * a - s * b + fx).astype(np.int64) + math.floor(ox)
-        row = np.floor(s * a + c * b + fy).astype(np.int64) + math.floor(oy)
+        ax, ay = px / res, py / res
+        fx, fy = np.float32(ax - math.floor(ax)), np.float32(ay - math.floor(ay))
+        col = np.floor(c * a - s * b + fx).astype(np.int64) + (math.floor(ax) - ix0)
+        row = np.floor(s * a + c * b + fy).astype(np.int64) + (math.floor(ay) - iy0)
         inside = (col >= 0) & (col < nx) & (row >= 0) & (row < ny)
         col, row = np.where(inside, col, 0), np.where(inside, row, 0)
         g = np.where(inside, g_classes[row, col], VOID).astype(np.int64)

@@ -11,10 +11,11 @@
 //! ```
 //!
 //! which is `floor(coordinate / resolution) - (ix0, iy0)` of the placed center, evaluated in
-//! cell units. The offset `o = x_p / res - ix0` is split into `floor(o)` (exact, integer) and
-//! its fraction; the rotation and the fraction are computed in f32 (see [`place_block`]), so
+//! cell units. `x_p / res` is split into `floor(x_p / res) - ix0` (exact, integer) and its
+//! fraction; the rotation and the fraction are computed in f32 (see [`place_block`]), so
 //! the cell can differ from the exact one only for centers within ~1e-5 cells of a border.
-//! Local cells farther than 2^21 cells from the vehicle are skipped. Cells outside the window
+//! The placement does not depend on the window's origin: two windows of one map place every
+//! cell in the same world cell. Local cells farther than 2^21 cells from the vehicle are skipped. Cells outside the window
 //! `[0, nx) x [0, ny)` carry no information.
 //!
 //! # Compared cells and weights
@@ -722,8 +723,8 @@ fn score_one(
             matched: 0,
         };
     }
-    let (ix, fx) = split_offset(px / global.resolution - global.ix0 as f64);
-    let (iy, fy) = split_offset(py / global.resolution - global.iy0 as f64);
+    let (ix, fx) = split_offset(px / global.resolution, global.ix0);
+    let (iy, fy) = split_offset(py / global.resolution, global.iy0);
     let placement = Placement {
         cos: yaw.cos() as f32,
         sin: yaw.sin() as f32,
@@ -803,14 +804,30 @@ const MAX_OFFSET_CELLS: f64 = 1_073_741_824.0;
 /// mantissa bits.
 const ROUND_MAGIC_F32: f32 = 12_582_912.0;
 
-/// The integer and fractional parts of an offset in cells: `floor(o)` (clamped to
-/// +-2^30) and `o - floor(o)` as f32 (0 for a clamped offset).
-fn split_offset(o: f64) -> (i32, f32) {
-    let whole = o.floor();
-    if whole.abs() <= MAX_OFFSET_CELLS {
-        (whole as i32, (o - whole) as f32)
+/// The particle's offset from the window origin in cells, split into an integer part
+/// `floor(a) - origin` (clamped to +-2^30) and the fraction `a - floor(a)` as f32 (0 for a
+/// clamped offset), where `a = x_p / res`.
+///
+/// The fraction is taken of `a` itself, not of `a - origin`: the subtraction can round when
+/// the offset is larger than `a` (a window origin on the other side of zero), and a placement
+/// that depends on the origin would make two windows of the same map disagree near cell
+/// borders. This way a cell lands in the same world cell whatever window holds it.
+fn split_offset(a: f64, origin: i64) -> (i32, f32) {
+    let limit = MAX_OFFSET_CELLS as i128;
+    let whole = a.floor();
+    // |whole| < 2^62 converts to i64 exactly and the difference fits i128; anything larger is
+    // beyond every window, as is a non-finite coordinate (the callers reject those).
+    let offset = if whole.abs() < 4.611_686_018_427_388e18 {
+        whole as i64 as i128 - origin as i128
+    } else if whole > 0.0 {
+        limit + 1
     } else {
-        ((MAX_OFFSET_CELLS.copysign(o)) as i32, 0.0)
+        -limit - 1
+    };
+    if offset.abs() <= limit {
+        (offset as i32, (a - whole) as f32)
+    } else {
+        (offset.clamp(-limit, limit) as i32, 0.0)
     }
 }
 
@@ -1831,6 +1848,101 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn offset_fraction_does_not_depend_on_the_window_origin() {
+        // a - origin rounds for these (the offset is larger than a): the fraction must not.
+        for &a in &[
+            0.1f64,
+            123.456_789_012_345,
+            -0.3,
+            -7.25e-9,
+            2.5e7 + 1.0 / 3.0,
+            1e15 + 0.5,
+        ] {
+            let (i0, f0) = split_offset(a, 0);
+            for origin in [-3_000_000i64, -17, 1, 999_999] {
+                let (i, f) = split_offset(a, origin);
+                assert_eq!(f.to_bits(), f0.to_bits(), "a = {a}, origin = {origin}");
+                let expected = a.floor() as i64 - origin;
+                if expected.abs() <= MAX_OFFSET_CELLS as i64 {
+                    assert_eq!(i as i64, expected, "a = {a}, origin = {origin}");
+                }
+                let _ = i0;
+            }
+        }
+        assert_eq!(split_offset(1e300, 0), (MAX_OFFSET_CELLS as i32, 0.0));
+        assert_eq!(split_offset(-1e300, 0), (-(MAX_OFFSET_CELLS as i32), 0.0));
+        assert_eq!(
+            split_offset(5.5, -(1 << 40)),
+            (MAX_OFFSET_CELLS as i32, 0.0)
+        );
+        assert_eq!(split_offset(5.5, i64::MIN), (MAX_OFFSET_CELLS as i32, 0.0));
+        assert_eq!(
+            split_offset(-5.5, i64::MAX),
+            (-(MAX_OFFSET_CELLS as i32), 0.0)
+        );
+    }
+
+    /// A window of a map and a smaller window of the same map (another origin) that still holds
+    /// every placed cell score every particle bit for bit the same.
+    #[test]
+    fn a_window_holding_every_placed_cell_scores_the_same() {
+        let mut rng = crate::localization::rng::Pcg64::new(7);
+        let (nx, ny) = (90usize, 70usize);
+        let classes: Vec<u8> = (0..nx * ny)
+            .map(|_| match rng.next_below(6) {
+                4 | 5 => VOID_ID,
+                c => c as u8,
+            })
+            .collect();
+        let inst: Vec<i32> = (0..nx * ny).map(|_| rng.next_below(3) as i32).collect();
+        let res = 0.1;
+        // the whole map starts at cell (-40, -30): world x in [-4.0, 5.0), y in [-3.0, 4.0)
+        let (ix0, iy0) = (-40i64, -30i64);
+        let whole = GlobalRaster::new(&classes, Some(&inst), false, ix0, iy0, nx, ny, res).unwrap();
+        // local cells within 0.6 m of the vehicle, particles in [0.2, 1.0) x [0.5, 1.3): every
+        // placed cell lies in cells [-5, 17) x [-2, 20); the crop is [-7, 19) x [-4, 22)
+        let (cx0, cy0, cnx, cny) = (-7i64, -4i64, 26usize, 26usize);
+        let mut crop_c = vec![VOID_ID; cnx * cny];
+        let mut crop_i = vec![0i32; cnx * cny];
+        for r in 0..cny {
+            for c in 0..cnx {
+                let (gr, gc) = ((cy0 - iy0) as usize + r, (cx0 - ix0) as usize + c);
+                crop_c[r * cnx + c] = classes[gr * nx + gc];
+                crop_i[r * cnx + c] = inst[gr * nx + gc];
+            }
+        }
+        let crop =
+            GlobalRaster::new(&crop_c, Some(&crop_i), false, cx0, cy0, cnx, cny, res).unwrap();
+        let m = 300;
+        let xy: Vec<f64> = (0..2 * m).map(|_| (rng.next_f64() - 0.5) * 0.84).collect();
+        let lc: Vec<u8> = (0..m).map(|_| rng.next_below(4) as u8).collect();
+        let lu: Vec<f32> = (0..m).map(|_| rng.next_f64() as f32).collect();
+        let li: Vec<i32> = (0..m).map(|_| rng.next_below(3) as i32).collect();
+        let local = LocalCells {
+            xy: &xy,
+            classes: &lc,
+            uncertainty: &lu,
+            instances: &li,
+        };
+        let particles: Vec<f64> = (0..500)
+            .flat_map(|_| {
+                let x = 0.2 + rng.next_f64() * 0.8;
+                let y = 0.5 + rng.next_f64() * 0.8;
+                [x, y, (rng.next_f64() - 0.5) * 7.0]
+            })
+            .collect();
+        let mut o = opts(ClassMetric::MeanIoU);
+        o.use_uncertainty = true;
+        o.use_instances = true;
+        o.regularizer = Some(10.0);
+        let a = score_particles(&whole, &local, &particles, &o).unwrap();
+        let b = score_particles(&crop, &local, &particles, &o).unwrap();
+        assert!(a.compared_cells.iter().all(|&c| c > 100));
+        assert!(a.matched_instances.iter().any(|&c| c > 0));
+        assert!(a == b, "the crop scores differently");
     }
 
     proptest! {
