@@ -118,6 +118,23 @@ def test_localize_a_map_written_by_uplam_map(tmp_path, mapped_tiny_drive):
     assert r.exit_code == 2 and "error" in r.output
 
 
+def test_localize_on_the_command_line_equals_the_dense_map(tmp_path, mapped_tiny_drive):
+    """`uplam localize` scores in windows of a SparseGlobalMap: the trajectories are those of
+    the dense GlobalMap over the map's bounding box, bit for bit."""
+    data = mapped_tiny_drive
+    out = tmp_path / "loc"
+    args = ["localize", str(data), "--map", str(tmp_path / "map"), "--out", str(out)]
+    r = CliRunner().invoke(app, [*args, "--particles", "40", "--seeds", "2", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    pm = mapping.PanopticMap.load(tmp_path / "map" / "map.npz")
+    cfg = UplamConfig().with_overrides(["localization.num_particles=40"])
+    dataset = registry.DataloaderRegistry.default().open(data)
+    runs = Localizer(GlobalMap.from_panoptic_map(pm), cfg).run(dataset, [0, 1], progress=False)
+    for run in runs:
+        written = np.load(out / f"trajectory_seed{run.seed}.npy")
+        np.testing.assert_array_equal(written, run.poses())
+
+
 def test_localize_records_its_seeds_and_refuses_maps_it_cannot_use(tmp_path, mapped_tiny_drive):
     data = mapped_tiny_drive
     runner = CliRunner()

@@ -23,7 +23,7 @@ from uplam.config import ConfigError, load_config
 if TYPE_CHECKING:
     from uplam.config import UplamConfig
     from uplam.data.dataset import Dataset
-    from uplam.localization import GlobalMap
+    from uplam.localization import GlobalMap, SparseGlobalMap
 
 GROUND_TRUTH_MAP = "ground-truth"
 MAP_FILE = "map.npz"
@@ -257,9 +257,11 @@ def _print_metrics_table(metrics: dict[str, Any]) -> None:
     console.print(table)
 
 
-def _load_global_map(map_dir: str, dataset: Dataset, cfg: UplamConfig) -> GlobalMap:
+def _load_global_map(
+    map_dir: str, dataset: Dataset, cfg: UplamConfig
+) -> GlobalMap | SparseGlobalMap:
     from uplam.data.dataset import check_taxonomy, gt_map
-    from uplam.localization import GlobalMap
+    from uplam.localization import GlobalMap, SparseGlobalMap
 
     if map_dir == GROUND_TRUTH_MAP:
         gt = gt_map(dataset)
@@ -277,4 +279,6 @@ def _load_global_map(map_dir: str, dataset: Dataset, cfg: UplamConfig) -> Global
     check_taxonomy(panoptic_map, cfg.taxonomy(), f"map {path}")
     if panoptic_map.num_cells == 0:
         raise ValueError(f"map {path}: has no observed cells; there is nothing to localize in")
-    return GlobalMap.from_panoptic_map(panoptic_map, cfg.mapping.method)
+    # Sparse: the particles are scored in windows around them, so memory follows the map's
+    # cells and not its bounding box (a long drive's box is many times its cells).
+    return SparseGlobalMap.from_panoptic_map(panoptic_map, cfg.mapping.method)

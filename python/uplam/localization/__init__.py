@@ -1,6 +1,8 @@
 """Uncertainty-aware panoptic particle-filter localization (SPEC 4, 5).
 
 - :class:`GlobalMap`, :class:`LocalMap`: the compared maps as plain arrays;
+  :class:`SparseGlobalMap`: a global map kept as its cells, scored in windows around the
+  particles (memory grows with the observed cells, not the bounding box);
 - :func:`score_particles`, :class:`ScoringOptions`: the particle weights (Rust);
 - :class:`ParticleFilter`: motion update, weights, estimate, resampling, KLD, injection;
 - :class:`Localizer`: a whole dataset (local maps from :func:`uplam.mapping.build_local_map`);
@@ -24,6 +26,7 @@ from uplam.localization.motion import MotionModel
 from uplam.localization.odometry import Odometry, planar_increments, simulate_odometry
 from uplam.localization.resampling import effective_sample_size, resample_indices
 from uplam.localization.scoring import ParticleScores, ScoringOptions, score_particles
+from uplam.localization.sparse_map import SparseGlobalMap
 
 __all__ = [
     "ABLATIONS",
@@ -41,6 +44,7 @@ __all__ = [
     "PoseEstimate",
     "ScoringOptions",
     "SeedAggregate",
+    "SparseGlobalMap",
     "UpdateInfo",
     "ablation_config",
     "aggregate_over_seeds",

@@ -50,6 +50,7 @@ from uplam.localization.resampling import (
     resample_indices,
 )
 from uplam.localization.scoring import ParticleScores, ScoringOptions, score_particles
+from uplam.localization.sparse_map import SparseGlobalMap
 
 logger = logging.getLogger(__name__)
 
@@ -90,21 +91,24 @@ class UpdateInfo:
 
 
 class ParticleFilter:
-    """Monte-Carlo localization in a :class:`GlobalMap`.
+    """Monte-Carlo localization in a :class:`GlobalMap` or a :class:`SparseGlobalMap`.
 
-    global_map: the map to localize in; config: the ``localization`` section (defaults of
+    global_map: the map to localize in (a sparse map is scored through dense windows around
+    the particles, with the same scores); config: the ``localization`` section (defaults of
     SPEC 4); rng: a ``numpy.random.Generator`` or an integer seed (default: ``config.seed``).
     Initialize with :meth:`initialize_gaussian` or :meth:`initialize_uniform` before stepping.
     """
 
     def __init__(
         self,
-        global_map: GlobalMap,
+        global_map: GlobalMap | SparseGlobalMap,
         config: LocalizationConfig | None = None,
         rng: np.random.Generator | int | None = None,
     ) -> None:
-        if not isinstance(global_map, GlobalMap):
-            raise ValueError("global_map: expected a uplam.localization.GlobalMap")
+        if not isinstance(global_map, (GlobalMap, SparseGlobalMap)):
+            raise ValueError(
+                "global_map: expected a uplam.localization.GlobalMap or SparseGlobalMap"
+            )
         if config is not None and not isinstance(config, LocalizationConfig):
             raise ValueError(
                 "config: expected the localization section (UplamConfig().localization), "
@@ -286,7 +290,9 @@ class ParticleFilter:
                 f"local map classes {missing.tolist()} do not occur in the global map; "
                 "they only lower every particle's score",
             )
-        scores = score_particles(self.particles, self.global_map, local_map, self.options)
+        scores = score_particles(
+            self.particles, self._scoring_map(local_map), local_map, self.options
+        )
         self.last_scores = scores
         ll = np.array(scores.log_weights, dtype=np.float64)
         nan = np.isnan(ll)
@@ -412,6 +418,21 @@ class ParticleFilter:
         return estimate
 
     # helpers --------------------------------------------------------------------------------
+    def _scoring_map(self, local_map: LocalMap) -> GlobalMap:
+        """The dense map to score in: the global map itself, or a window of a sparse one that
+        holds every cell the local map can land on from any particle."""
+        if isinstance(self.global_map, GlobalMap):
+            return self.global_map
+        xy = local_map.xy
+        reach = float(np.sqrt(np.max(xy[:, 0] ** 2 + xy[:, 1] ** 2)))
+        finite = self.particles[np.all(np.isfinite(self.particles), axis=1)]
+        if finite.shape[0] == 0:  # every particle scores -inf; any window does
+            finite = np.zeros((1, 3))
+        lo, hi = finite[:, :2].min(axis=0), finite[:, :2].max(axis=0)
+        return self.global_map.window_covering(
+            lo[0] - reach, lo[1] - reach, hi[0] + reach, hi[1] + reach
+        )
+
     def _informative_cells(self) -> np.ndarray:
         if self._informative is None:
             self._informative = self.global_map.informative_cells()

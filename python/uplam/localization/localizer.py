@@ -33,6 +33,7 @@ from uplam.localization.errors import ErrorSummary, FrameErrors, frame_errors, s
 from uplam.localization.filter import FilterStats, ParticleFilter
 from uplam.localization.maps import GlobalMap, LocalMap
 from uplam.localization.odometry import Odometry, simulate_odometry
+from uplam.localization.sparse_map import SparseGlobalMap
 
 logger = logging.getLogger(__name__)
 
@@ -77,23 +78,26 @@ class LocalizationRun:
 class Localizer:
     """Runs the particle filter over a dataset.
 
-    global_map: the map to localize in; config: the full configuration (``localization``,
-    ``odometry``, ``mapping`` sections); local_maps: optional ``frame -> LocalMap`` (default:
-    ``uplam.mapping.build_local_map`` with ``perception``, then
+    global_map: the map to localize in (dense, or a :class:`SparseGlobalMap` for maps whose
+    bounding box is far larger than their cells; the same results); config: the full
+    configuration (``localization``, ``odometry``, ``mapping`` sections); local_maps: optional
+    ``frame -> LocalMap`` (default: ``uplam.mapping.build_local_map`` with ``perception``, then
     ``LocalMap.from_panoptic_map(..., config.mapping.method)``); perception: optional
     ``frame -> {camera: PerceptionImage}`` (default: the frame's precomputed perception).
     """
 
     def __init__(
         self,
-        global_map: GlobalMap,
+        global_map: GlobalMap | SparseGlobalMap,
         config: UplamConfig | None = None,
         *,
         local_maps: LocalMapSource | None = None,
         perception: PerceptionSource | None = None,
     ) -> None:
-        if not isinstance(global_map, GlobalMap):
-            raise ValueError("global_map: expected a uplam.localization.GlobalMap")
+        if not isinstance(global_map, (GlobalMap, SparseGlobalMap)):
+            raise ValueError(
+                "global_map: expected a uplam.localization.GlobalMap or SparseGlobalMap"
+            )
         if config is not None and not isinstance(config, UplamConfig):
             raise ValueError(
                 f"config: expected a UplamConfig (all sections), got {type(config).__name__}"
