@@ -1,6 +1,7 @@
 """Benchmark: localizing along a long diagonal drive in a dense GlobalMap vs a SparseGlobalMap.
 
-Usage: python benches/bench_sparse_map.py [--length-m L] [--frames F] [--particles P] [--json]
+Usage: python benches/bench_sparse_map.py [--length-m L] [--frames F] [--particles P]
+       [--store] [--json]
 
 Scene: a straight road of ``L`` meters (default 3000) at 45 degrees, 14 m of drivable with edge
 and dashed lane lines and a 0.6 m sign every 40 m on each side, at 0.1 m cells: the observed
@@ -8,7 +9,9 @@ cells are a few percent of the bounding box. Each contender runs in its own proc
 its peak RSS is its own): build the map (dense: the box raster the localizer used before;
 sparse: the cells), then ``F`` filter steps of ``P`` particles (the full method) driving 2 m
 per frame from the road's middle, with local maps observed from the map at the true pose.
-The two runs must give identical estimates.
+With ``--store`` a third contender localizes in a tile store of the same map
+(``TileStoreGlobalMap``, needs the dask extra), written once beforehand (not timed). The runs
+must give identical estimates.
 
 Prints the figures and, with --json, a last line with one JSON object: box_cells,
 observed_cells, dense / sparse map bytes, peak RSS above the imports, map build seconds,
@@ -19,10 +22,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -62,18 +66,69 @@ def road_cells(length_m: float):
     return ix[keep], iy[keep], classes[keep], instances[keep]
 
 
-def rss_bytes() -> int:
+def status_bytes(field: str) -> int:
+    """A memory figure of /proc/self/status (VmRSS, VmHWM), bytes."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) * 1024
     return 0
 
 
-def run_one(mode: str, length_m: float, frames: int, particles: int) -> dict[str, object]:
+def reset_peak_rss() -> None:
+    """Restart the peak (VmHWM) at the current RSS (Linux >= 4.0), so that the scene's own
+    temporaries do not count."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
+def write_store(path: str, length_m: float) -> None:
+    """The road as a tile store: one measurement per cell, alpha 10 for its class, 1 for the
+    others (so every aggregator gives the road's classes)."""
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.distributed import write_map
+    from uplam.mapping import PanopticMap
+    from uplam.mapping.landmarks import LandmarkData
+    from uplam.mapping.panoptic_map import RawCells
+    from uplam.mapping.quantization import EVIDENCE_FRAC_BITS, LOG_ODDS_FRAC_BITS
+
+    ix, iy, classes, instances = road_cells(length_m)
+    order = np.lexsort((ix, iy))
+    ix, iy, classes, instances = ix[order], iy[order], classes[order], instances[order]
+    alpha = np.ones((ix.size, 4), np.float32)
+    alpha[np.arange(ix.size), classes] = 10.0
+    q = alpha / alpha.sum(axis=1, keepdims=True)
+    raw = RawCells(
+        ix=ix,
+        iy=iy,
+        counts=np.ones(ix.size, np.uint32),
+        evidence=(alpha.astype(np.float64) * 2.0**EVIDENCE_FRAC_BITS).astype(np.uint64),
+        log_odds=np.round(np.log(q / (1 - q)) * 2.0**LOG_ODDS_FRAC_BITS).astype(np.int64),
+        latest_alpha=alpha,
+        latest_timestamp=np.zeros(ix.size),
+        instances=instances,
+    )
+    ids = np.unique(instances[instances > 0])
+    first = np.searchsorted(instances[order := np.argsort(instances, kind="stable")], ids)
+    landmarks = LandmarkData(
+        ids=ids.astype(np.int64),
+        class_ids=np.full(ids.size, 2, np.uint8),
+        point_sums=np.column_stack(
+            [(ix[order][first] + 0.5) * RES, (iy[order][first] + 0.5) * RES, np.full(ids.size, 2.0)]
+        ),
+        num_points=np.ones(ids.size, np.int64),
+        observations=np.ones(ids.size, np.int64),
+    )
+    pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, RES, landmarks=landmarks)
+    write_map(pm, path)
+
+
+def run_one(
+    mode: str, length_m: float, frames: int, particles: int, store: str | None = None
+) -> dict[str, object]:
     from uplam.config.models import LocalizationConfig
     from uplam.geometry import GridWindow
-    from uplam.localization import GlobalMap, ParticleFilter, SparseGlobalMap
+    from uplam.localization import GlobalMap, ParticleFilter, SparseGlobalMap, TileStoreGlobalMap
     from uplam.localization.synthetic import observe_local_map
 
     ix, iy, classes, instances = road_cells(length_m)
@@ -86,16 +141,20 @@ def run_one(mode: str, length_m: float, frames: int, particles: int) -> dict[str
     )
     # the local maps come from windows of a separate sparse map, the same in both runs
     observer = SparseGlobalMap(extent, ix, iy, classes, instances, 4, margin_m=60.0)
-    base = rss_bytes()
+    base = status_bytes("VmRSS")
+    reset_peak_rss()
     t0 = time.perf_counter()
     if mode == "dense":
         cls = np.full(extent.shape, 255, np.uint8)
         inst = np.zeros(extent.shape, np.int32)
         cls[iy - extent.iy0, ix - extent.ix0] = classes
         inst[iy - extent.iy0, ix - extent.ix0] = instances
-        gm: GlobalMap | SparseGlobalMap = GlobalMap(extent, cls, inst, 4)
+        gm: GlobalMap | SparseGlobalMap | TileStoreGlobalMap = GlobalMap(extent, cls, inst, 4)
         del cls, inst
         map_bytes = int(gm.classes.nbytes + gm.instances.nbytes + gm._labels.nbytes)
+    elif mode == "store":
+        gm = TileStoreGlobalMap(str(store))
+        map_bytes = 0  # nothing held beyond the tile index and the cached windows
     else:
         gm = SparseGlobalMap(extent, ix, iy, classes, instances, 4)
         map_bytes = gm.nbytes
@@ -118,8 +177,8 @@ def run_one(mode: str, length_m: float, frames: int, particles: int) -> dict[str
         estimates.append(pf.estimate().pose)
         pf.resample()
         step_ms.append((time.perf_counter() - t1) * 1e3)
-    windows = gm.cached_windows() if isinstance(gm, SparseGlobalMap) else [gm.window]
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    windows = gm.cached_windows() if not isinstance(gm, GlobalMap) else [gm.window]
+    peak = status_bytes("VmHWM")
     return {
         "mode": mode,
         "box_cells": int(extent.nx * extent.ny),
@@ -129,6 +188,7 @@ def run_one(mode: str, length_m: float, frames: int, particles: int) -> dict[str
         "peak_rss_above_start": int(peak - base),
         "build_s": build_s,
         "step_ms_mean": float(np.mean(step_ms[1:])),
+        "step_ms_max": float(np.max(step_ms)),
         "final_error_m": float(np.hypot(*(np.array(estimates[-1][:2]) - pose[:2]))),
         "estimates": np.array(estimates).tolist(),
     }
@@ -139,31 +199,44 @@ def main() -> None:
     parser.add_argument("--length-m", type=float, default=3000.0)
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--store", action="store_true", help="also localize in a tile store")
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--mode", choices=["dense", "sparse"], help=argparse.SUPPRESS)
+    parser.add_argument("--mode", choices=["dense", "sparse", "store"], help=argparse.SUPPRESS)
+    parser.add_argument("--store-path", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.mode:
-        print(json.dumps(run_one(args.mode, args.length_m, args.frames, args.particles)))
+        result = run_one(args.mode, args.length_m, args.frames, args.particles, args.store_path)
+        print(json.dumps(result))
         return
     results = {}
-    for mode in ("sparse", "dense"):
-        cmd = [sys.executable, __file__, "--mode", mode, "--length-m", str(args.length_m)]
-        cmd += ["--frames", str(args.frames), "--particles", str(args.particles)]
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-        results[mode] = json.loads(out.strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory() as scratch:
+        modes = ["sparse", "dense"]
+        store_path = str(Path(scratch) / "road.zarr")
+        if args.store:
+            t0 = time.perf_counter()
+            write_store(store_path, args.length_m)
+            print(f"tile store written in {time.perf_counter() - t0:.1f} s (not timed below)")
+            modes.append("store")
+        for mode in modes:
+            cmd = [sys.executable, __file__, "--mode", mode, "--length-m", str(args.length_m)]
+            cmd += ["--frames", str(args.frames), "--particles", str(args.particles)]
+            cmd += ["--store-path", store_path]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+            results[mode] = json.loads(out.strip().splitlines()[-1])
     d, s = results["dense"], results["sparse"]
-    identical = d["estimates"] == s["estimates"]
-    require(identical, "the sparse map's estimates differ from the dense map's")
+    identical = all(r["estimates"] == d["estimates"] for r in results.values())
+    require(identical, "the windowed maps' estimates differ from the dense map's")
     mb = 1 / 2**20
     print(
         f"road {args.length_m:.0f} m at 45 deg, {RES} m cells: box {d['box_cells']:,} cells, "
         f"observed {d['observed_cells']:,} ({100 * d['observed_cells'] / d['box_cells']:.1f} %)"
     )
-    for name, r in (("dense", d), ("sparse", s)):
+    for name, r in results.items():
         peak = r["peak_rss_above_start"] * mb
         print(
             f"{name:>6}: map {r['map_bytes'] * mb:9.1f} MiB, peak RSS +{peak:8.1f} MiB, "
-            f"build {r['build_s']:6.2f} s, step {r['step_ms_mean']:6.2f} ms "
+            f"build {r['build_s']:6.2f} s, step {r['step_ms_mean']:6.2f} ms (max "
+            f"{r['step_ms_max']:.0f}) "
             f"({args.particles} particles), largest window {r['largest_window_cells']:,} cells, "
             f"final error {r['final_error_m']:.2f} m"
         )
@@ -174,7 +247,7 @@ def main() -> None:
     )
     if args.json:
         summary = {k: v for k, v in d.items() if k in ("box_cells", "observed_cells")}
-        for name, r in (("dense", d), ("sparse", s)):
+        for name, r in results.items():
             for key in ("map_bytes", "peak_rss_above_start", "build_s", "step_ms_mean"):
                 summary[f"{name}_{key}"] = r[key]
         summary["identical"] = identical

@@ -204,7 +204,7 @@ def test_bad_input_raises_clear_errors():
     )
     with pytest.raises(ValueError, match="spread over"):
         spread.window_covering(0.0, 0.0, 104_857.0, 104_857.0)
-    with pytest.raises(ValueError, match="GlobalMap or SparseGlobalMap"):
+    with pytest.raises(ValueError, match="SparseGlobalMap or TileStoreGlobalMap"):
         ParticleFilter("map")  # type: ignore[arg-type]
 
 

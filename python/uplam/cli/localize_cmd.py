@@ -23,11 +23,13 @@ from uplam.config import ConfigError, load_config
 if TYPE_CHECKING:
     from uplam.config import UplamConfig
     from uplam.data.dataset import Dataset
-    from uplam.localization import GlobalMap, SparseGlobalMap
+    from uplam.localization import GlobalMap, WindowedGlobalMap
 
 GROUND_TRUTH_MAP = "ground-truth"
 MAP_FILE = "map.npz"
 """The map file in a folder written by ``uplam map``."""
+STORE_DIR = "map.zarr"
+"""The tile store in a folder written by ``uplam map`` with a scheduler (maps of any size)."""
 
 
 def localize(
@@ -36,8 +38,9 @@ def localize(
         str,
         typer.Option(
             "--map",
-            help=f"Map folder written by 'uplam map' (or its map.npz), or '{GROUND_TRUTH_MAP}' "
-            "for the dataset's own ground-truth BEV map.",
+            help=f"Map folder written by 'uplam map' (its map.npz, else its map.zarr tile store), "
+            f"a map.npz, a tile store, or '{GROUND_TRUTH_MAP}' for the dataset's own "
+            "ground-truth BEV map.",
         ),
     ],
     out: Annotated[
@@ -259,9 +262,9 @@ def _print_metrics_table(metrics: dict[str, Any]) -> None:
 
 def _load_global_map(
     map_dir: str, dataset: Dataset, cfg: UplamConfig
-) -> GlobalMap | SparseGlobalMap:
+) -> GlobalMap | WindowedGlobalMap:
     from uplam.data.dataset import check_taxonomy, gt_map
-    from uplam.localization import GlobalMap, SparseGlobalMap
+    from uplam.localization import GlobalMap, SparseGlobalMap, TileStoreGlobalMap
 
     if map_dir == GROUND_TRUTH_MAP:
         gt = gt_map(dataset)
@@ -269,6 +272,17 @@ def _load_global_map(
             raise ValueError("the dataset has no ground-truth map; pass --map MAPDIR")
         return GlobalMap.from_ground_truth(gt, cfg.taxonomy().num_classes)
     path = Path(map_dir)
+    if path.is_dir() and not (path / MAP_FILE).exists():
+        store = path / STORE_DIR if (path / STORE_DIR).is_dir() else path
+        if (store / "zarr.json").exists():
+            # read window by window: a fleet map may be larger than this machine's memory
+            store_map = TileStoreGlobalMap(store, cfg.mapping.method)
+            check_taxonomy(store_map, cfg.taxonomy(), f"tile store {store}")
+            return store_map
+        raise FileNotFoundError(
+            f"{path}: holds neither {MAP_FILE} nor a tile store ({STORE_DIR}); run 'uplam map' "
+            "first"
+        )
     if path.is_dir():
         path = path / MAP_FILE
     if not path.exists():

@@ -148,7 +148,8 @@ def fleet_map(
         _remove_stale(run_dir, (*IMAGE_NAMES, "map.npz"))
         typer.echo(
             f"note: {num_cells} cells (> {NPZ_MAX_CELLS}): no map.npz or images; query the "
-            "tile store window by window (uplam.distributed.TileStore)",
+            "tile store window by window (uplam.distributed.TileStore); 'uplam localize "
+            f"--map {run_dir}' localizes in it",
             err=True,
         )
     landmark_source: Any = panoptic_map if panoptic_map is not None else result.store

@@ -3,6 +3,7 @@
 - :class:`GlobalMap`, :class:`LocalMap`: the compared maps as plain arrays;
   :class:`SparseGlobalMap`: a global map kept as its cells, scored in windows around the
   particles (memory grows with the observed cells, not the bounding box);
+  :class:`TileStoreGlobalMap`: the same read window by window from a tile store;
 - :func:`score_particles`, :class:`ScoringOptions`: the particle weights (Rust);
 - :class:`ParticleFilter`: motion update, weights, estimate, resampling, KLD, injection;
 - :class:`Localizer`: a whole dataset (local maps from :func:`uplam.mapping.build_local_map`);
@@ -27,6 +28,8 @@ from uplam.localization.odometry import Odometry, planar_increments, simulate_od
 from uplam.localization.resampling import effective_sample_size, resample_indices
 from uplam.localization.scoring import ParticleScores, ScoringOptions, score_particles
 from uplam.localization.sparse_map import SparseGlobalMap
+from uplam.localization.store_map import TileStoreGlobalMap
+from uplam.localization.windowed_map import WindowedGlobalMap
 
 __all__ = [
     "ABLATIONS",
@@ -45,7 +48,9 @@ __all__ = [
     "ScoringOptions",
     "SeedAggregate",
     "SparseGlobalMap",
+    "TileStoreGlobalMap",
     "UpdateInfo",
+    "WindowedGlobalMap",
     "ablation_config",
     "aggregate_over_seeds",
     "effective_sample_size",

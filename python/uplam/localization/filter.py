@@ -50,7 +50,7 @@ from uplam.localization.resampling import (
     resample_indices,
 )
 from uplam.localization.scoring import ParticleScores, ScoringOptions, score_particles
-from uplam.localization.sparse_map import SparseGlobalMap
+from uplam.localization.windowed_map import WindowedGlobalMap
 
 logger = logging.getLogger(__name__)
 
@@ -91,9 +91,10 @@ class UpdateInfo:
 
 
 class ParticleFilter:
-    """Monte-Carlo localization in a :class:`GlobalMap` or a :class:`SparseGlobalMap`.
+    """Monte-Carlo localization in a :class:`GlobalMap` or a windowed map
+    (:class:`SparseGlobalMap`, :class:`TileStoreGlobalMap`).
 
-    global_map: the map to localize in (a sparse map is scored through dense windows around
+    global_map: the map to localize in (a windowed map is scored through dense windows around
     the particles, with the same scores); config: the ``localization`` section (defaults of
     SPEC 4); rng: a ``numpy.random.Generator`` or an integer seed (default: ``config.seed``).
     Initialize with :meth:`initialize_gaussian` or :meth:`initialize_uniform` before stepping.
@@ -101,13 +102,14 @@ class ParticleFilter:
 
     def __init__(
         self,
-        global_map: GlobalMap | SparseGlobalMap,
+        global_map: GlobalMap | WindowedGlobalMap,
         config: LocalizationConfig | None = None,
         rng: np.random.Generator | int | None = None,
     ) -> None:
-        if not isinstance(global_map, (GlobalMap, SparseGlobalMap)):
+        if not isinstance(global_map, (GlobalMap, WindowedGlobalMap)):
             raise ValueError(
-                "global_map: expected a uplam.localization.GlobalMap or SparseGlobalMap"
+                "global_map: expected a uplam.localization.GlobalMap, SparseGlobalMap or "
+                "TileStoreGlobalMap"
             )
         if config is not None and not isinstance(config, LocalizationConfig):
             raise ValueError(
@@ -115,6 +117,12 @@ class ParticleFilter:
                 f"got {type(config).__name__}"
             )
         self.config = config or LocalizationConfig()
+        if self.config.injection.enabled and not _can_sample_cells(global_map):
+            raise ValueError(
+                "localization.injection: random particles are drawn from the map's cells, "
+                f"which {type(global_map).__name__} does not hold in memory; load the map into "
+                "a SparseGlobalMap or turn injection off"
+            )
         self.global_map = global_map
         self.options = ScoringOptions.from_config(self.config)
         self.motion = MotionModel.from_config(self.config.motion)
@@ -456,6 +464,10 @@ class ParticleFilter:
         else:
             self._warned.add(kind)
             logger.warning("%s (further occurrences are counted in FilterStats)", message)
+
+
+def _can_sample_cells(global_map: GlobalMap | WindowedGlobalMap) -> bool:
+    return isinstance(global_map, GlobalMap) or global_map.can_sample_cells
 
 
 def _log_ema(log_avg: float, log_value: float, alpha: float) -> float:

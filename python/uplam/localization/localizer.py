@@ -33,7 +33,7 @@ from uplam.localization.errors import ErrorSummary, FrameErrors, frame_errors, s
 from uplam.localization.filter import FilterStats, ParticleFilter
 from uplam.localization.maps import GlobalMap, LocalMap
 from uplam.localization.odometry import Odometry, simulate_odometry
-from uplam.localization.sparse_map import SparseGlobalMap
+from uplam.localization.windowed_map import WindowedGlobalMap
 
 logger = logging.getLogger(__name__)
 
@@ -78,8 +78,9 @@ class LocalizationRun:
 class Localizer:
     """Runs the particle filter over a dataset.
 
-    global_map: the map to localize in (dense, or a :class:`SparseGlobalMap` for maps whose
-    bounding box is far larger than their cells; the same results); config: the full
+    global_map: the map to localize in (dense, or a windowed map: :class:`SparseGlobalMap` for
+    maps whose bounding box is far larger than their cells, :class:`TileStoreGlobalMap` for a
+    tile store; the same results); config: the full
     configuration (``localization``, ``odometry``, ``mapping`` sections); local_maps: optional
     ``frame -> LocalMap`` (default: ``uplam.mapping.build_local_map`` with ``perception``, then
     ``LocalMap.from_panoptic_map(..., config.mapping.method)``); perception: optional
@@ -88,15 +89,16 @@ class Localizer:
 
     def __init__(
         self,
-        global_map: GlobalMap | SparseGlobalMap,
+        global_map: GlobalMap | WindowedGlobalMap,
         config: UplamConfig | None = None,
         *,
         local_maps: LocalMapSource | None = None,
         perception: PerceptionSource | None = None,
     ) -> None:
-        if not isinstance(global_map, (GlobalMap, SparseGlobalMap)):
+        if not isinstance(global_map, (GlobalMap, WindowedGlobalMap)):
             raise ValueError(
-                "global_map: expected a uplam.localization.GlobalMap or SparseGlobalMap"
+                "global_map: expected a uplam.localization.GlobalMap, SparseGlobalMap or "
+                "TileStoreGlobalMap"
             )
         if config is not None and not isinstance(config, UplamConfig):
             raise ValueError(

@@ -1,0 +1,146 @@
+"""Global maps that the particle filter scores through dense windows around its particles.
+
+A :class:`WindowedGlobalMap` holds (or can read) a map whose bounding box is too large for one
+dense :class:`~uplam.localization.GlobalMap`. Before each update the filter asks it for a
+window that holds every cell the local map can land on from any particle
+(:meth:`WindowedGlobalMap.window_covering`); a new window is grown by ``margin_m`` on each side
+and clipped to the map's extent, so that the following frames reuse it, and the last
+``cached_windows`` windows are kept and shared by every filter that localizes in the map (e.g.
+the seeds of a :class:`~uplam.localization.Localizer`).
+
+The scores equal those in a dense ``GlobalMap`` over the whole extent, bit for bit: the scorer
+places a cell independently of the window's origin, and a window that holds every placed cell
+of the extent compares the same cells (cells beyond the extent are outside both).
+
+Subclasses: :class:`~uplam.localization.SparseGlobalMap` (the cells in memory) and
+:class:`~uplam.localization.TileStoreGlobalMap` (read from a tile store, window by window).
+"""
+
+from __future__ import annotations
+
+import threading
+from abc import ABC, abstractmethod
+from collections import OrderedDict
+
+import numpy as np
+
+from uplam._validation import as_integer
+from uplam.classes import VOID_ID
+from uplam.geometry.grid import GridWindow
+from uplam.localization.maps import GlobalMap
+
+# The scorer's limits on one dense window (uplam-core `GlobalRaster::new`).
+MAX_WINDOW_SIDE = 1 << 29
+MAX_WINDOW_CELLS = (1 << 32) - 1
+
+
+class WindowedGlobalMap(ABC):
+    """A global map scored through cached dense windows (see the module docstring).
+
+    extent: the map's window (cells outside it carry no information; for a mapping map its
+    observed bounding box); num_classes: K; margin_m: meters added on each side of a requested
+    window; cached_windows: how many windows are kept.
+    """
+
+    #: Whether :meth:`informative_cells` can list every cell (random poses on the map).
+    can_sample_cells = True
+
+    def __init__(
+        self,
+        extent: GridWindow,
+        num_classes: int,
+        *,
+        margin_m: float = 50.0,
+        cached_windows: int = 4,
+    ) -> None:
+        if not isinstance(extent, GridWindow):
+            raise ValueError(f"extent: expected a GridWindow, got {type(extent).__name__}")
+        k = as_integer(num_classes, "num_classes")
+        if not 1 <= k < VOID_ID:
+            raise ValueError(f"num_classes: expected 1..{VOID_ID - 1}, got {num_classes}")
+        try:
+            margin = float(margin_m)
+        except (TypeError, ValueError):
+            margin = float("nan")
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin_m: must be finite and >= 0 meters, got {margin_m!r}")
+        self.extent = extent
+        self.num_classes = k
+        self.margin_m = margin
+        self._cache_size = as_integer(cached_windows, "cached_windows", minimum=1)
+        self._cache: OrderedDict[tuple[int, int, int, int], GlobalMap] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @property
+    def resolution(self) -> float:
+        return self.extent.resolution
+
+    @abstractmethod
+    def classes_present(self) -> np.ndarray:
+        """Sorted class ids that occur in the map."""
+
+    @abstractmethod
+    def informative_cells(self) -> np.ndarray:
+        """(N, 2) float64 world centers of the cells with a class (meters), sorted by (iy, ix)
+        as :meth:`GlobalMap.informative_cells`."""
+
+    @abstractmethod
+    def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
+        """The dense window of cells ``[x0, x1] x [y0, y1]`` (inclusive, inside the extent)."""
+
+    def window_covering(self, x_min: float, y_min: float, x_max: float, y_max: float) -> GlobalMap:
+        """A dense window holding every cell of the extent that a point in ``[x_min, x_max] x
+        [y_min, y_max]`` (world meters) can fall in, from the cache when one holds it; a new
+        window is grown by ``margin_m`` and clipped to the extent.
+
+        Raises ValueError when the window would exceed the scorer's limits (2^29 cells a side,
+        2^32 - 1 in all): the particles are spread over too large an area.
+        """
+        bounds = np.array([x_min, y_min, x_max, y_max], dtype=np.float64)
+        if not np.all(np.isfinite(bounds)) or x_min > x_max or y_min > y_max:
+            raise ValueError(
+                f"bounds: expected finite x_min <= x_max, y_min <= y_max, got {bounds}"
+            )
+        r = self.resolution
+        e = self.extent
+        # one cell of slack on each side: a placed center can round into the next cell
+        lo_x, hi_x = self._clip_x(np.floor(x_min / r) - 1), self._clip_x(np.floor(x_max / r) + 1)
+        lo_y, hi_y = self._clip_y(np.floor(y_min / r) - 1), self._clip_y(np.floor(y_max / r) + 1)
+        with self._lock:
+            for key, window in self._cache.items():
+                x0, y0, x1, y1 = key
+                if x0 <= lo_x and hi_x <= x1 and y0 <= lo_y and hi_y <= y1:
+                    self._cache.move_to_end(key)
+                    return window
+            grow = int(np.ceil(self.margin_m / r))
+            key = (
+                max(lo_x - grow, e.ix0),
+                max(lo_y - grow, e.iy0),
+                min(hi_x + grow, e.ix0 + max(e.nx, 1) - 1),
+                min(hi_y + grow, e.iy0 + max(e.ny, 1) - 1),
+            )
+            nx, ny = key[2] - key[0] + 1, key[3] - key[1] + 1
+            if nx > MAX_WINDOW_SIDE or ny > MAX_WINDOW_SIDE or nx * ny > MAX_WINDOW_CELLS:
+                raise ValueError(
+                    f"the particles are spread over {nx * r:.0f} x {ny * r:.0f} m ({ny} x {nx} "
+                    "cells); one dense window holds at most 2^32 - 1 cells: start from a pose, "
+                    "or localize in a smaller region"
+                )
+            window = self._crop(*key)
+            self._cache[key] = window
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+            return window
+
+    def cached_windows(self) -> list[GridWindow]:
+        """The windows in the cache, the most recently used last."""
+        with self._lock:
+            return [w.window for w in self._cache.values()]
+
+    def _clip_x(self, value: float) -> int:
+        e = self.extent
+        return int(min(max(value, e.ix0), e.ix0 + max(e.nx, 1) - 1))
+
+    def _clip_y(self, value: float) -> int:
+        e = self.extent
+        return int(min(max(value, e.iy0), e.iy0 + max(e.ny, 1) - 1))
