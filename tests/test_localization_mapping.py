@@ -94,6 +94,7 @@ def test_localize_a_map_written_by_uplam_map(tmp_path, mapped_tiny_drive):
     assert metrics["frames"] == 4
     assert metrics["per_seed"]["0"]["stats"]["steps"] == 4
     assert (out / "trajectory_seed0.kitti").read_text().count("\n") == 4
+    assert (out / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the map file itself is accepted too; a corrupt one is a clear error
     r = runner.invoke(
         app,

@@ -223,3 +223,58 @@ def test_unsorted_cells_are_sorted_and_void_cells_dropped():
     assert full.window == w
     assert full.classes[9, 0] == 2 and full.instances[9, 0] == 5
     assert full.classes[4, 5] == VOID_ID and full.instances[4, 5] == 0
+
+
+def test_overview_pools_the_highest_class_and_reads_only_near_the_path():
+    from uplam.localization.plots import map_overview
+
+    dense = random_map(3, nx=64, ny=40, ix0=-20, iy0=8)
+    sparse = SparseGlobalMap.from_global_map(dense)
+    region = GridWindow(-24, 4, 72, 48, 0.1)  # beyond the map on every side
+    near = np.array([[0.0, 2.0]])
+    for gm in (dense, sparse):
+        np.testing.assert_array_equal(gm.classes_in(region)[4:44, 4:68], dense.classes)
+        full, stride = map_overview(gm, region, near, max_side=100, near_m=100.0)
+        assert stride == 1
+        np.testing.assert_array_equal(full, gm.classes_in(region))
+        pooled, stride = map_overview(gm, region, near, max_side=18, near_m=100.0, chunk_cells=8)
+        assert stride == 4 and pooled.shape == (12, 18)
+        blocks = full.reshape(12, 4, 18, 4).swapaxes(1, 2).reshape(12, 18, 16)
+        rank = np.where(blocks == VOID_ID, -1, blocks.astype(int)).max(axis=2)
+        np.testing.assert_array_equal(pooled, np.where(rank < 0, VOID_ID, rank))
+    # only chunks near the points are read: far ones stay void
+    far, _ = map_overview(sparse, region, np.array([[-2.3, 0.5]]), near_m=0.1, chunk_cells=8)
+    assert np.count_nonzero(far != VOID_ID) <= 3 * 3 * 64
+    assert np.count_nonzero(far != VOID_ID) > 0
+    with pytest.raises(ValueError, match="resolution"):
+        sparse.classes_in(GridWindow(0, 0, 2, 2, 0.2))
+
+
+def test_trajectory_figure_survives_a_run_lost_far_away(tmp_path):
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.localization import FilterStats, LocalizationRun
+    from uplam.localization.plots import plot_trajectories_on_map
+
+    dense = straight_road_map(length_m=80.0)
+    n = 20
+    truth = np.column_stack([np.linspace(5, 60, n), np.zeros(n), np.zeros(n)])
+    lost = truth.copy()
+    lost[-5:, 0] = 1e9  # diverged: far beyond the map
+    runs = [
+        LocalizationRun(
+            seed=s,
+            estimates=est,
+            covariances=np.zeros((n, 3, 3)),
+            timestamps=np.arange(n) * 0.1,
+            ground_truth=truth,
+            step_ms=np.ones(n),
+            particle_counts=np.full(n, 10),
+            statuses=["ok"] * n,
+            stats=FilterStats(),
+        )
+        for s, est in ((0, truth + 0.1), (1, lost))
+    ]
+    for gm in (dense, SparseGlobalMap.from_global_map(dense)):
+        out = tmp_path / f"{type(gm).__name__}.png"
+        plot_trajectories_on_map(runs, gm, PAPER_TAXONOMY, out, title="road")
+        assert out.read_bytes()[:4] == b"\x89PNG"

@@ -110,7 +110,7 @@ def localize(
     )
     from uplam.localization import Localizer, aggregate_over_seeds
     from uplam.localization.ablations import ablation_config
-    from uplam.localization.plots import plot_errors
+    from uplam.localization.plots import plot_errors, plot_trajectories_on_map
     from uplam.localization.trajectory import write_kitti, write_npy, write_tum
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -208,6 +208,9 @@ def localize(
     if summaries:
         metrics["over_seeds"] = aggregate_over_seeds(summaries).to_dict()
         plot_errors(runs, run_dir / "errors.png", title=f"{dataset.name}: localization errors")
+    plot_trajectories_on_map(
+        runs, global_map, cfg.taxonomy(), run_dir / "trajectory.png", title=f"{dataset.name}"
+    )
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     if summaries:
         _print_metrics_table(metrics)

@@ -134,6 +134,26 @@ class GlobalMap:
         """Sorted class ids that occur in the map (computed once)."""
         return self._present
 
+    def classes_in(self, window: GridWindow) -> np.ndarray:
+        """(ny, nx) uint8 classes over ``window`` (same resolution; ``VOID_ID`` outside the
+        map's window)."""
+        if not isinstance(window, GridWindow):
+            raise ValueError(f"window: expected a GridWindow, got {type(window).__name__}")
+        if not np.isclose(window.resolution, self.resolution, rtol=1e-9, atol=0.0):
+            raise ValueError(
+                f"window: resolution {window.resolution} m differs from the map's "
+                f"{self.resolution} m"
+            )
+        w = self.window
+        out = np.full(window.shape, VOID_ID, np.uint8)
+        x0, x1 = max(w.ix0, window.ix0), min(w.ix0 + w.nx, window.ix0 + window.nx)
+        y0, y1 = max(w.iy0, window.iy0), min(w.iy0 + w.ny, window.iy0 + window.ny)
+        if x0 < x1 and y0 < y1:
+            out[y0 - window.iy0 : y1 - window.iy0, x0 - window.ix0 : x1 - window.ix0] = (
+                self.classes[y0 - w.iy0 : y1 - w.iy0, x0 - w.ix0 : x1 - w.ix0]
+            )
+        return out
+
     def core_arguments(self) -> dict[str, Any]:
         """Keyword arguments of ``uplam._core.score_particles`` for this map."""
         w = self.window

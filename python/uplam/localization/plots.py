@@ -1,4 +1,5 @@
-"""Error plot of localization runs (matplotlib, Agg backend: no display needed)."""
+"""Figures of localization runs (matplotlib, Agg backend: no display needed): the errors over
+the frames, and the trajectories on the map."""
 
 from __future__ import annotations
 
@@ -7,8 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from uplam.classes import VOID_ID, ClassTaxonomy
+from uplam.geometry.grid import GridWindow
 from uplam.io.atomic import atomic_write
 from uplam.localization.localizer import LocalizationRun
+from uplam.localization.maps import GlobalMap
+from uplam.localization.windowed_map import WindowedGlobalMap
 
 _PANELS = (
     ("lateral", "lateral [m]"),
@@ -48,4 +53,123 @@ def plot_errors(runs: Sequence[LocalizationRun], path: str | Path, title: str = 
     fig.tight_layout()
     with atomic_write(Path(path)) as handle:
         fig.savefig(handle, format="png", dpi=120)
+    plt.close(fig)
+
+
+def map_overview(
+    global_map: GlobalMap | WindowedGlobalMap,
+    region: GridWindow,
+    near_xy: np.ndarray,
+    *,
+    max_side: int = 1600,
+    near_m: float = 60.0,
+    chunk_cells: int = 2048,
+) -> tuple[np.ndarray, int]:
+    """The classes of ``region`` at most ``max_side`` pixels a side: one pixel per ``s x s``
+    cells, the highest class id among them (so thin markings and small landmarks stay
+    visible; ``VOID_ID`` only where all are void). Only the parts within ``near_m`` of the
+    points ``near_xy (N, 2)`` (world meters) are read, in chunks of ``chunk_cells`` cells a
+    side, so a long drive through a large map (a tile store) reads its corridor, not the box.
+
+    Returns the (rows, cols) uint8 image, row 0 at ``region.iy0`` (y up with the row
+    index), and ``s``.
+    """
+    res = global_map.resolution
+    stride = max(1, int(np.ceil(max(region.nx, region.ny) / max_side)))
+    nx, ny = -(-region.nx // stride) * stride, -(-region.ny // stride) * stride
+    span = max(stride, (chunk_cells // stride) * stride)
+    image = np.full((ny // stride, nx // stride), VOID_ID, np.uint8)
+    pts = np.asarray(near_xy, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    reach = int(np.ceil(near_m / res))
+    grid = np.array([-(-nx // span), -(-ny // span)])  # chunks along x, y
+    chunks: list[tuple[int, int]] = []
+    if pts.size:
+        cells = np.floor(pts / res).astype(np.int64) - np.array([region.ix0, region.iy0])
+        lo = np.clip((cells - reach) // span, 0, grid - 1)
+        hi = np.clip((cells + reach) // span, 0, grid - 1)
+        inside = np.all(hi >= lo, axis=1) & np.all(cells + reach >= 0, axis=1)
+        inside &= np.all(cells - reach < np.array([nx, ny]), axis=1)
+        picked = np.zeros((int(grid[1]), int(grid[0])), bool)
+        for (x0, y0), (x1, y1) in zip(lo[inside], hi[inside], strict=True):
+            picked[y0 : y1 + 1, x0 : x1 + 1] = True
+        chunks = [(int(cx), int(cy)) for cy, cx in zip(*np.nonzero(picked), strict=True)]
+    for cx, cy in chunks:
+        x0, y0 = cx * span, cy * span
+        w = GridWindow(
+            region.ix0 + x0, region.iy0 + y0, min(span, nx - x0), min(span, ny - y0), res
+        )
+        classes = global_map.classes_in(w)
+        rank = np.where(classes == VOID_ID, 0, classes.astype(np.int16) + 1)
+        h, wd = rank.shape
+        pooled = rank.reshape(h // stride, stride, wd // stride, stride).max(axis=(1, 3))
+        image[y0 // stride : (y0 + h) // stride, x0 // stride : (x0 + wd) // stride] = np.where(
+            pooled == 0, VOID_ID, pooled - 1
+        ).astype(np.uint8)
+    return image, stride
+
+
+def plot_trajectories_on_map(
+    runs: Sequence[LocalizationRun],
+    global_map: GlobalMap | WindowedGlobalMap,
+    taxonomy: ClassTaxonomy,
+    path: str | Path,
+    *,
+    title: str = "",
+    margin_m: float = 20.0,
+    max_side: int = 1600,
+) -> None:
+    """The map around the runs with the reference trajectory (when known) and each seed's
+    estimate, as PNG. Cells without a class are white."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from uplam.visualization.maps import colorize_classes
+
+    if not runs:
+        raise ValueError("runs: nothing to draw")
+    paths = [r.estimates[:, :2] for r in runs]
+    reference = runs[0].ground_truth
+    if reference is not None:
+        paths.insert(0, reference[:, :2])
+    xy = np.concatenate(paths)
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    res = global_map.resolution
+    lo = np.floor((xy.min(axis=0) - margin_m) / res).astype(np.int64)
+    hi = np.floor((xy.max(axis=0) + margin_m) / res).astype(np.int64)
+    # no further than the map reaches: an estimate lost far away is drawn beside the image
+    e = global_map.window if isinstance(global_map, GlobalMap) else global_map.extent
+    grow = int(np.ceil(margin_m / res))
+    lo = np.clip(lo, [e.ix0 - grow, e.iy0 - grow], [e.ix0 + e.nx + grow, e.iy0 + e.ny + grow])
+    hi = np.clip(hi, lo, [e.ix0 + e.nx + grow, e.iy0 + e.ny + grow])
+    region = GridWindow(int(lo[0]), int(lo[1]), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1), res)
+    image, stride = map_overview(global_map, region, xy, max_side=max_side)
+    x0, y0 = region.ix0 * res, region.iy0 * res
+    extent = (x0, x0 + image.shape[1] * stride * res, y0, y0 + image.shape[0] * stride * res)
+    aspect = image.shape[0] / max(image.shape[1], 1)
+    fig, ax = plt.subplots(figsize=(8.0, min(12.0, max(3.0, 8.0 * aspect)) + 0.6))
+    ax.imshow(
+        colorize_classes(image, taxonomy, image != VOID_ID),
+        origin="lower",
+        extent=extent,
+        interpolation="nearest",
+    )
+    if reference is not None:
+        ax.plot(reference[:, 0], reference[:, 1], color="black", lw=1.2, label="reference")
+    for run in runs:
+        est = run.estimates
+        ax.plot(est[:, 0], est[:, 1], lw=1.0, ls="--", label=f"estimate, seed {run.seed}")
+    start = runs[0].estimates[0]
+    ax.plot(start[0], start[1], "o", color="tab:green", ms=5, label="start")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if len(runs) <= 10:
+        ax.legend(loc="upper right", fontsize=8)
+    cell = f"{res * stride:g} m" if stride > 1 else f"{res:g} m"
+    ax.set_title((title + "\n" if title else "") + f"map pixels of {cell}", fontsize=10)
+    fig.tight_layout()
+    with atomic_write(Path(path)) as handle:
+        fig.savefig(handle, format="png", dpi=110)
     plt.close(fig)

@@ -34,6 +34,15 @@ MAX_WINDOW_SIDE = 1 << 29
 MAX_WINDOW_CELLS = (1 << 32) - 1
 
 
+def _check_resolution(window: GridWindow, resolution: float) -> None:
+    if not isinstance(window, GridWindow):
+        raise ValueError(f"window: expected a GridWindow, got {type(window).__name__}")
+    if not np.isclose(window.resolution, resolution, rtol=1e-9, atol=0.0):
+        raise ValueError(
+            f"window: resolution {window.resolution} m differs from the map's {resolution} m"
+        )
+
+
 class WindowedGlobalMap(ABC):
     """A global map scored through cached dense windows (see the module docstring).
 
@@ -131,6 +140,22 @@ class WindowedGlobalMap(ABC):
             while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
             return window
+
+    def classes_in(self, window: GridWindow) -> np.ndarray:
+        """(ny, nx) uint8 classes over ``window`` (the map's resolution; ``VOID_ID`` beyond
+        the extent), read without the cache: for figures of any part of the map."""
+        _check_resolution(window, self.resolution)
+        e = self.extent
+        x0, y0 = max(window.ix0, e.ix0), max(window.iy0, e.iy0)
+        x1 = min(window.ix0 + window.nx, e.ix0 + e.nx) - 1
+        y1 = min(window.iy0 + window.ny, e.iy0 + e.ny) - 1
+        out = np.full(window.shape, VOID_ID, np.uint8)
+        if x0 <= x1 and y0 <= y1:
+            part = self._crop(x0, y0, x1, y1)
+            out[y0 - window.iy0 : y1 + 1 - window.iy0, x0 - window.ix0 : x1 + 1 - window.ix0] = (
+                part.classes
+            )
+        return out
 
     def cached_windows(self) -> list[GridWindow]:
         """The windows in the cache, the most recently used last."""
