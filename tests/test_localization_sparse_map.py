@@ -278,3 +278,46 @@ def test_trajectory_figure_survives_a_run_lost_far_away(tmp_path):
         out = tmp_path / f"{type(gm).__name__}.png"
         plot_trajectories_on_map(runs, gm, PAPER_TAXONOMY, out, title="road")
         assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_audit_edge_cases_are_refused_before_allocating():
+    one = np.zeros(1, np.int64)
+    args = (one, one, np.ones(1, np.uint8), np.zeros(1, np.int32), 4)
+    # exactly 2^32 - 1 cells: the scorer refuses it, so the window is never cropped
+    edge = SparseGlobalMap(GridWindow(0, 0, 65535, 65537, 0.1), *args, margin_m=0)
+
+    def no_crop(*key):
+        raise AssertionError(f"cropped {key}")
+
+    edge._crop = no_crop  # type: ignore[method-assign]
+    with pytest.raises(ValueError, match="spread over"):
+        edge.window_covering(0.0, 0.0, 1e6, 1e6)
+    w = GridWindow(0, 0, 10, 10, 0.1)
+    for margin in (True, 1e308, float("inf"), "x"):
+        with pytest.raises(ValueError, match="margin_m"):
+            SparseGlobalMap(w, *args, margin_m=margin)  # type: ignore[arg-type]
+    sparse = SparseGlobalMap(w, *args)
+    with pytest.raises(ValueError, match="bounds"):
+        sparse.window_covering("a", 0.0, 1.0, 1.0)  # type: ignore[arg-type]
+
+
+def test_a_local_cell_the_scorer_skips_does_not_grow_the_window():
+    dense = straight_road_map(length_m=60.0)
+    sparse = SparseGlobalMap.from_global_map(dense, margin_m=1.0)
+    local = observe_local_map(dense, (20.0, 0.0, 0.0), rng=0)
+    far = LocalMap(
+        np.vstack([local.xy, [[3e5, 0.0]]]),  # 3e6 cells out: beyond the scorer's 2^21
+        np.append(local.classes, 0).astype(np.uint8),
+        np.append(local.uncertainty, 0.1).astype(np.float32),
+        np.append(local.instances, 0).astype(np.int32),
+        local.resolution,
+    )
+    pf = ParticleFilter(sparse, rng=0)
+    pf.initialize_gaussian((20.0, 0.0, 0.0))
+    window = pf._scoring_map(far)
+    assert window.window.nx * window.window.ny < 2_000_000
+    dense_pf = ParticleFilter(dense, rng=0)
+    dense_pf.initialize_gaussian((20.0, 0.0, 0.0))
+    pf.update(far)
+    dense_pf.update(far)
+    np.testing.assert_array_equal(pf.log_weights, dense_pf.log_weights)

@@ -119,3 +119,13 @@ def test_what_a_store_cannot_do_is_refused_clearly(mapped, tmp_path):
     damaged = TileStoreGlobalMap(broken)
     with pytest.raises(TileStoreError):
         damaged.window_covering(-100.0, -100.0, 100.0, 100.0)
+
+
+def test_store_arguments_and_a_uniform_start_are_refused_up_front(mapped):
+    _, _, store = mapped
+    for bad in (5, None):
+        with pytest.raises(ValueError, match="store: expected a TileStore"):
+            TileStoreGlobalMap(bad)  # type: ignore[arg-type]
+    cfg = UplamConfig().with_overrides(["localization.init_mode=uniform"])
+    with pytest.raises(ValueError, match="init_mode"):
+        Localizer(TileStoreGlobalMap(store), cfg)

@@ -47,7 +47,14 @@ class TileStoreGlobalMap(WindowedGlobalMap):
         from uplam.distributed.store import TileStore
         from uplam.mapping.panoptic_map import check_method
 
-        opened = store if isinstance(store, TileStore) else TileStore(store)
+        if isinstance(store, TileStore):
+            opened = store
+        elif isinstance(store, (str, Path)):
+            opened = TileStore(store)
+        else:
+            raise ValueError(
+                f"store: expected a TileStore or the path of one, got {type(store).__name__}"
+            )
         check_method(method)
         if opened.num_cells == 0:
             raise ValueError(f"{opened.path}: has no observed cells; there is nothing to match")

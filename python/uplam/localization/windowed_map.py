@@ -29,9 +29,12 @@ from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
 from uplam.localization.maps import GlobalMap
 
-# The scorer's limits on one dense window (uplam-core `GlobalRaster::new`).
+# The scorer's limits on one dense window (uplam-core `GlobalRaster::new`: sides of at most
+# 2^29 cells, fewer than 2^32 - 1 cells in all).
 MAX_WINDOW_SIDE = 1 << 29
-MAX_WINDOW_CELLS = (1 << 32) - 1
+MAX_WINDOW_CELLS = (1 << 32) - 2
+# A margin this many cells wide or more is refused (it would overflow the cell arithmetic).
+_MAX_MARGIN_CELLS = float(1 << 40)
 
 
 def _check_resolution(window: GridWindow, resolution: float) -> None:
@@ -68,11 +71,13 @@ class WindowedGlobalMap(ABC):
         if not 1 <= k < VOID_ID:
             raise ValueError(f"num_classes: expected 1..{VOID_ID - 1}, got {num_classes}")
         try:
-            margin = float(margin_m)
+            margin = float("nan") if isinstance(margin_m, bool) else float(margin_m)
         except (TypeError, ValueError):
             margin = float("nan")
-        if not (np.isfinite(margin) and margin >= 0):
-            raise ValueError(f"margin_m: must be finite and >= 0 meters, got {margin_m!r}")
+        if not (np.isfinite(margin) and 0 <= margin < _MAX_MARGIN_CELLS * extent.resolution):
+            raise ValueError(
+                f"margin_m: expected meters >= 0 and below 2^40 cells, got {margin_m!r}"
+            )
         self.extent = extent
         self.num_classes = k
         self.margin_m = margin
@@ -103,9 +108,14 @@ class WindowedGlobalMap(ABC):
         window is grown by ``margin_m`` and clipped to the extent.
 
         Raises ValueError when the window would exceed the scorer's limits (2^29 cells a side,
-        2^32 - 1 in all): the particles are spread over too large an area.
+        fewer than 2^32 - 1 in all): the particles are spread over too large an area.
         """
-        bounds = np.array([x_min, y_min, x_max, y_max], dtype=np.float64)
+        try:
+            bounds = np.array([x_min, y_min, x_max, y_max], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"bounds: expected four numbers (meters), got {(x_min, y_min, x_max, y_max)!r}"
+            ) from None
         if not np.all(np.isfinite(bounds)) or x_min > x_max or y_min > y_max:
             raise ValueError(
                 f"bounds: expected finite x_min <= x_max, y_min <= y_max, got {bounds}"
@@ -132,8 +142,8 @@ class WindowedGlobalMap(ABC):
             if nx > MAX_WINDOW_SIDE or ny > MAX_WINDOW_SIDE or nx * ny > MAX_WINDOW_CELLS:
                 raise ValueError(
                     f"the particles are spread over {nx * r:.0f} x {ny * r:.0f} m ({ny} x {nx} "
-                    "cells); one dense window holds at most 2^32 - 1 cells: start from a pose, "
-                    "or localize in a smaller region"
+                    "cells); one dense window holds fewer than 2^32 - 1 cells: start from a "
+                    "pose, or localize in a smaller region"
                 )
             window = self._crop(*key)
             self._cache[key] = window

@@ -15,7 +15,8 @@
 //! fraction; the rotation and the fraction are computed in f32 (see [`place_block`]), so
 //! the cell can differ from the exact one only for centers within ~1e-5 cells of a border.
 //! The placement does not depend on the window's origin: two windows of one map place every
-//! cell in the same world cell. Local cells farther than 2^21 cells from the vehicle are skipped. Cells outside the window
+//! cell in the same world cell. Local cells more than 2^21 cells from the vehicle along x or y
+//! are skipped. Cells outside the window
 //! `[0, nx) x [0, ny)` carry no information.
 //!
 //! # Compared cells and weights
@@ -791,7 +792,7 @@ const _: () = assert!(BLOCK % BANKS == 0);
 /// Flat raster index meaning "outside the window".
 const OUTSIDE: u32 = u32::MAX;
 
-/// Local cells farther than this many cells from the vehicle are skipped (2^21 cells: 210 km
+/// Local cells farther than this many cells from the vehicle along x or y are skipped (2^21 cells: 210 km
 /// at 0.1 m), so that every rotated coordinate stays below 2^22, where [`floor_to_i32`] is
 /// exact.
 const MAX_LOCAL_CELLS: f64 = 2_097_152.0;
