@@ -321,3 +321,21 @@ def test_a_local_cell_the_scorer_skips_does_not_grow_the_window():
     pf.update(far)
     dense_pf.update(far)
     np.testing.assert_array_equal(pf.log_weights, dense_pf.log_weights)
+
+
+def test_reach_and_class_census():
+    local = LocalMap(
+        np.array([[3.0, 4.0], [-1.0, 0.5], [0.0, -2.0]]),
+        np.zeros(3, np.uint8),
+        np.full(3, 0.2, np.float32),
+        np.zeros(3, np.int32),
+        0.1,
+    )
+    assert local.reach_m() == 5.0
+    assert LocalMap.empty(0.1).reach_m() == 0.0
+    # the census of a raster larger than one slice (2^22 cells): classes on both sides
+    classes = np.full((2100, 2100), VOID_ID, np.uint8)
+    classes[0, 0], classes[-1, -1] = 3, 1
+    gm = GlobalMap(GridWindow(0, 0, 2100, 2100, 0.1), classes, np.zeros((2100, 2100), np.int32), 4)
+    assert gm.classes_present().tolist() == [1, 3]
+    assert gm.classes_present() is gm.classes_present()  # computed once

@@ -56,9 +56,6 @@ logger = logging.getLogger(__name__)
 
 UpdateStatus = Literal["ok", "empty_local_map", "no_overlap", "degenerate"]
 
-# uplam-core `MAX_LOCAL_CELLS`: local cells farther along x or y are not placed.
-_MAX_LOCAL_CELLS = 2_097_152.0
-
 
 @dataclass
 class FilterStats:
@@ -434,12 +431,7 @@ class ParticleFilter:
         holds every cell the local map can land on from any particle."""
         if isinstance(self.global_map, GlobalMap):
             return self.global_map
-        # the scorer skips cells more than 2^21 cells from the vehicle along x or y
-        xy = local_map.xy
-        placed = np.all(np.abs(xy / local_map.resolution) <= _MAX_LOCAL_CELLS, axis=1)
-        if not np.any(placed):
-            placed[:] = True  # nothing lands anywhere; any window does
-        reach = float(np.sqrt(np.max(xy[placed, 0] ** 2 + xy[placed, 1] ** 2)))
+        reach = local_map.reach_m()
         finite = self.particles[np.all(np.isfinite(self.particles), axis=1)]
         if finite.shape[0] == 0:  # every particle scores -inf; any window does
             finite = np.zeros((1, 3))

@@ -30,6 +30,8 @@ if TYPE_CHECKING:
 
 # Packed labels keep the class in bits 0-6 (see uplam-core `pack_labels`).
 _MAX_PACKED_CLASSES = 127
+# uplam-core `MAX_LOCAL_CELLS`: local cells farther along x or y are not placed.
+_MAX_LOCAL_CELLS = 2_097_152.0
 
 
 def _check_labels(classes: np.ndarray, num_classes: int, name: str) -> None:
@@ -56,7 +58,7 @@ class GlobalMap:
     num_classes: int
     _labels: np.ndarray = field(init=False, repr=False)
     _flagged: bool = field(init=False, repr=False)
-    _present: np.ndarray = field(init=False, repr=False)
+    _present: np.ndarray | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.window, GridWindow):
@@ -80,7 +82,9 @@ class GlobalMap:
         object.__setattr__(self, "instances", readonly(instances))
         object.__setattr__(self, "_labels", readonly(labels))
         object.__setattr__(self, "_flagged", flagged)
-        object.__setattr__(self, "_present", readonly(_present_classes(classes)))
+        # on first use: a histogram of the raster costs more than the rest of the checks, and
+        # the windows a windowed map crops for the filter never need it
+        object.__setattr__(self, "_present", None)
 
     @property
     def resolution(self) -> float:
@@ -132,7 +136,11 @@ class GlobalMap:
 
     def classes_present(self) -> np.ndarray:
         """Sorted class ids that occur in the map (computed once)."""
-        return self._present
+        present = self._present
+        if present is None:  # two threads may both compute it: the same array
+            present = readonly(_present_classes(self.classes))
+            object.__setattr__(self, "_present", present)
+        return present
 
     def classes_in(self, window: GridWindow) -> np.ndarray:
         """(ny, nx) uint8 classes over ``window`` (same resolution; ``VOID_ID`` outside the
@@ -168,7 +176,12 @@ class GlobalMap:
 
 def _present_classes(classes: np.ndarray) -> np.ndarray:
     """Sorted ids (VOID_ID excluded) occurring in a uint8 label array."""
-    counts = np.bincount(classes.ravel(), minlength=256)
+    flat = classes.ravel()
+    counts = np.zeros(256, np.int64)
+    # in slices: bincount widens its input to int64, 8 bytes per cell of a whole raster at once
+    step = 1 << 22
+    for start in range(0, flat.size, step):
+        counts += np.bincount(flat[start : start + step], minlength=256)
     counts[VOID_ID] = 0
     return np.flatnonzero(counts).astype(np.uint8)
 
@@ -188,6 +201,7 @@ class LocalMap:
     uncertainty: np.ndarray
     instances: np.ndarray
     resolution: float
+    _reach: float | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         xy = as_array(self.xy, "xy", (None, 2), np.float64, shape_text="(M, 2)")
@@ -258,6 +272,23 @@ class LocalMap:
     def classes_present(self) -> np.ndarray:
         """Sorted class ids that occur in the local map."""
         return _present_classes(self.classes)
+
+    def reach_m(self) -> float:
+        """The largest distance of a cell center from the vehicle (meters; 0 when empty),
+        leaving out cells the scorer skips (more than 2^21 cells out along x or y); computed
+        once."""
+        reach = self._reach
+        if reach is None:
+            xy = self.xy
+            if len(xy) == 0:
+                reach = 0.0
+            else:
+                if float(np.max(np.abs(xy))) / self.resolution > _MAX_LOCAL_CELLS:
+                    xy = xy[np.all(np.abs(xy / self.resolution) <= _MAX_LOCAL_CELLS, axis=1)]
+                squares = np.einsum("ij,ij->i", xy, xy)
+                reach = float(np.sqrt(np.max(squares))) if len(squares) else 0.0
+            object.__setattr__(self, "_reach", reach)
+        return reach
 
     def check_against(self, global_map: GlobalMap) -> None:
         """Raise ValueError when this map cannot be compared with ``global_map``."""
