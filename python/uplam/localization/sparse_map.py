@@ -17,7 +17,7 @@ import numpy as np
 from uplam._validation import as_array
 from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
-from uplam.localization.maps import GlobalMap, _check_labels
+from uplam.localization.maps import GlobalMap, _check_labels, _present_classes
 from uplam.localization.windowed_map import WindowedGlobalMap
 
 if TYPE_CHECKING:
@@ -93,8 +93,7 @@ class SparseGlobalMap(WindowedGlobalMap):
         self._keys = (ranks << _COLUMN_BITS) | (ix - self._ix_min)
         self._classes = classes
         self._instances = instances
-        counts = np.bincount(classes, minlength=256)
-        self._present = np.flatnonzero(counts[:VOID_ID]).astype(np.uint8)
+        self._present = _present_classes(classes)
 
     # construction -------------------------------------------------------------------------
     @classmethod
