@@ -68,3 +68,18 @@ def test_sensor_seed_keeps_town_and_route_and_changes_the_noise():
     assert not np.array_equal(p0.alpha, p1.alpha)
     # the same scene: ground-truth labels do not depend on the noise
     assert np.array_equal(base.labels(1, "front")[0], other.labels(1, "front")[0])
+
+
+def test_a_second_pass_can_reuse_the_town():
+    from uplam.config import UplamConfig
+
+    cfg = UplamConfig().with_overrides(["simulation.drive.num_frames=3"])
+    first = SyntheticDrive(cfg)
+    again = SyntheticDrive(cfg.simulation.model_copy(update={"sensor_seed": 7}), world=first.world)
+    fresh = SyntheticDrive(cfg.simulation.model_copy(update={"sensor_seed": 7}))
+    assert again.world is first.world
+    np.testing.assert_array_equal(again[1].points, fresh[1].points)
+    with pytest.raises(ValueError, match="another town or seed"):
+        SyntheticDrive(cfg, seed=1, world=first.world)
+    with pytest.raises(ValueError, match="expected a World"):
+        SyntheticDrive(cfg, world="town")  # type: ignore[arg-type]

@@ -157,7 +157,8 @@ def run_demo(config: UplamConfig, *, progress: bool = True) -> DemoResult:
     stop = _timed(timings, "setup_s")
     mapping_drive = SyntheticDrive(config)
     loc_config = localization_drive_config(config)
-    localization_drive = SyntheticDrive(loc_config)
+    # the same town: its world (and ray-cast scene) is generated once
+    localization_drive = SyntheticDrive(loc_config, world=mapping_drive.world)
     stop()
 
     # 1. mapping drive -> map (all aggregators in one pass) and pixel metrics

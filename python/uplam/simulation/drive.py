@@ -74,8 +74,10 @@ def _resolve(config: SimulationConfig | UplamConfig | None, seed: int | None) ->
 class SyntheticDrive:
     """A drive through a synthetic town (implements the Dataset protocol).
 
-    ``SyntheticDrive(config=None, seed=None)``: config a ``SimulationConfig`` or a whole
-    ``UplamConfig`` (its ``simulation`` section); ``seed`` overrides ``config.seed``.
+    ``SyntheticDrive(config=None, seed=None, *, world=None)``: config a ``SimulationConfig``
+    or a whole ``UplamConfig`` (its ``simulation`` section); ``seed`` overrides
+    ``config.seed``; ``world``: the town of another drive with the same ``town`` settings and
+    seed (e.g. a second pass), reused instead of generated again (about 1 s).
 
     - ``len(drive)``, ``drive[i] -> Frame``: LiDAR points (N, 4) float32 x, y, z, intensity
       in the LiDAR frame, ``images[camera]`` (H, W, 3) uint8 RGB, ``perception[camera]``
@@ -87,10 +89,24 @@ class SyntheticDrive:
     """
 
     def __init__(
-        self, config: SimulationConfig | UplamConfig | None = None, seed: int | None = None
+        self,
+        config: SimulationConfig | UplamConfig | None = None,
+        seed: int | None = None,
+        *,
+        world: World | None = None,
     ) -> None:
         self.config = _resolve(config, seed)
-        self.world: World = generate_world(self.config.town, self.config.seed)
+        if world is None:
+            world = generate_world(self.config.town, self.config.seed)
+        elif not isinstance(world, World):
+            raise ValueError(f"world: expected a World, got {type(world).__name__}")
+        elif world.seed != self.config.seed or world.config != self.config.town:
+            # a drive of another town would pair its trajectory with the wrong streets
+            raise ValueError(
+                "world: generated from another town or seed than this drive's configuration "
+                f"(world seed {world.seed}, simulation.seed {self.config.seed})"
+            )
+        self.world: World = world
         self.trajectory: Trajectory = generate_trajectory(
             self.world.network, self.world.approaches, self.config.drive, self.config.seed
         )
