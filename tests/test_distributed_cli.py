@@ -109,6 +109,9 @@ def test_store_without_scheduler(drives, tmp_path):
     assert result.exit_code == 0, result.output
     ref = reference_map([FleetDriveLoader(a, frames=24)], UplamConfig())
     assert_same_map(ref, TileStore(store).load(), same_ids=True)
+    # a store outside the run folder is recorded by its absolute path
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["files"]["store"] == str(store.resolve())
     # the store path exists now: a second run refuses to overwrite it
     again = CliRunner().invoke(app, ["map", str(a), "--out", str(out), "--store", str(store)])
     assert again.exit_code == 2 and "already exists" in again.output

@@ -129,3 +129,43 @@ def test_store_arguments_and_a_uniform_start_are_refused_up_front(mapped):
     cfg = UplamConfig().with_overrides(["localization.init_mode=uniform"])
     with pytest.raises(ValueError, match="init_mode"):
         Localizer(TileStoreGlobalMap(store), cfg)
+
+
+def test_localize_refuses_what_it_cannot_do_before_reading_frames(mapped, tmp_path, monkeypatch):
+    path, _, store = mapped
+    monkeypatch.setitem(registry.BUILTIN_DATALOADERS, "fleet-drive", LOADER)
+    cfg_file = tmp_path / "config.yaml"
+    CFG.save_yaml(cfg_file)
+    base = ["localize", str(path), "--map", str(store.path), "--config", str(cfg_file)]
+    runner = CliRunner()
+    for extra, text in (
+        (["--set", "localization.injection.enabled=true"], "localization.injection"),
+        (["--set", "localization.init_mode=uniform"], "init_mode=uniform"),
+        (["--set", "mapping.resolution_m=0.2"], "--config MAPDIR/config.yaml"),
+    ):
+        out = tmp_path / f"refused-{len(text)}"
+        r = runner.invoke(app, [*base, *extra, "--out", str(out), "--no-progress"])
+        assert r.exit_code == 2, r.output
+        assert text in r.output
+        assert not out.exists()
+    # a map folder is no output folder: its config.yaml and metrics.json are the map's
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    shutil.copytree(store.path, run_dir / "map.zarr")
+    r = runner.invoke(app, [*base, "--out", str(run_dir), "--no-progress"])
+    assert r.exit_code == 2 and "holds a map" in r.output
+    # a rerun with fewer seeds leaves no files of the seeds it did not run
+    out = tmp_path / "loc"
+    for seeds in ("2", "1"):
+        r = runner.invoke(
+            app, [*base, "--out", str(out), "--seeds", seeds, "--particles", "20", "--no-progress"]
+        )
+        assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.glob("*seed*")) == [
+        "errors_seed0.csv",
+        "trajectory_seed0.kitti",
+        "trajectory_seed0.npy",
+        "trajectory_seed0.tum",
+    ]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["map_source"] == f"tile store {store.path}"

@@ -337,3 +337,25 @@ def test_missing_perception_of_one_camera_stops_mapping(written, tmp_path):
     )
     assert result.exit_code != 0
     assert "frame 1" in result.output and "no precomputed perception" in result.output
+
+
+def test_simulate_refuses_a_taxonomy_it_does_not_label(tmp_path):
+    from typer.testing import CliRunner
+
+    from uplam.cli import app
+
+    cfg = tmp_path / "tax.yaml"
+    cfg.write_text(
+        "classes:\n"
+        "  - {name: road, color: [128, 64, 128]}\n"
+        "  - {name: marking, color: [255, 215, 0]}\n"
+        "  - {name: sign, color: [30, 90, 255], is_thing: true}\n"
+        "  - {name: light, color: [0, 200, 80], is_thing: true}\n"
+    )
+    out = tmp_path / "drive"
+    r = CliRunner().invoke(
+        app, ["simulate", "--out", str(out), "--frames", "2", "--config", str(cfg)]
+    )
+    assert r.exit_code == 2, r.output
+    assert "the simulator labels the paper's classes" in r.output
+    assert not out.exists()

@@ -97,8 +97,9 @@ def localize(
 ) -> None:
     """Localize every frame of DATASET in a map with the particle filter.
 
-    Writes per run folder the trajectory (TUM, KITTI, .npy), per-frame errors (CSV),
-    metrics.json and an error plot."""
+    Writes per run folder, per seed, the trajectory (TUM, KITTI, .npy) and the per-frame
+    errors (CSV); metrics.json, config.yaml, an error plot (errors.png) and the map with the
+    trajectories (trajectory.png)."""
     from uplam.data.dataset import check_taxonomy
     from uplam.data.registry import DataloaderRegistry
     from uplam.io.atomic import atomic_write_text
@@ -134,6 +135,11 @@ def localize(
             check_output_dir(out)  # before the runs, so that a bad --out costs nothing
         except OutputFolderError as exc:
             raise refused(exc) from None
+        if (out / MAP_FILE).exists() or (out / STORE_DIR).exists():
+            # its config.yaml and metrics.json are the map's: localization would replace them
+            raise refused(
+                ValueError(f"--out: {out} holds a map ({MAP_FILE} / {STORE_DIR}); choose another")
+            )
 
     try:
         check_device_name(device)
@@ -177,6 +183,7 @@ def localize(
     except OutputFolderError as exc:
         raise refused(exc) from None
     cfg.save_yaml(run_dir / "config.yaml")
+    _remove_stale_seed_files(run_dir, [r.seed for r in runs])
     per_seed = {}
     for run in runs:
         stem = f"seed{run.seed}"
@@ -197,6 +204,7 @@ def localize(
     metrics: dict[str, object] = {
         "dataset": str(dataset),
         "map": map_dir,
+        "map_source": _map_source(global_map),
         "odometry": odometry,
         "reference_poses": reference_spec,
         "frames": len(runs[0].timestamps),
@@ -209,7 +217,11 @@ def localize(
         metrics["over_seeds"] = aggregate_over_seeds(summaries).to_dict()
         plot_errors(runs, run_dir / "errors.png", title=f"{dataset.name}: localization errors")
     plot_trajectories_on_map(
-        runs, global_map, cfg.taxonomy(), run_dir / "trajectory.png", title=f"{dataset.name}"
+        runs,
+        global_map,
+        cfg.taxonomy(),
+        run_dir / "trajectory.png",
+        title=f"{dataset.name} in {map_dir}",
     )
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     if summaries:
@@ -266,6 +278,65 @@ def _print_metrics_table(metrics: dict[str, Any]) -> None:
 def _load_global_map(
     map_dir: str, dataset: Dataset, cfg: UplamConfig
 ) -> GlobalMap | WindowedGlobalMap:
+    """The map ``--map`` names, checked against the configuration (classes, resolution, what
+    a windowed map cannot do) before any frame is read."""
+    from uplam.localization import GlobalMap
+
+    global_map = _open_global_map(map_dir, dataset, cfg)
+    resolution = cfg.mapping.resolution_m
+    if not np.isclose(global_map.resolution, resolution, rtol=1e-9, atol=0.0):
+        raise ValueError(
+            f"map {map_dir}: cells of {global_map.resolution} m, the configuration's local maps "
+            f"{resolution} m; use the map's configuration (--config MAPDIR/config.yaml) or "
+            f"--set mapping.resolution_m={global_map.resolution}"
+        )
+    loc = cfg.localization
+    if not isinstance(global_map, GlobalMap) and not global_map.can_sample_cells:
+        wanted = [
+            name
+            for name, on in (
+                ("localization.init_mode=uniform", loc.init_mode == "uniform"),
+                ("localization.injection.enabled", loc.injection.enabled),
+            )
+            if on
+        ]
+        if wanted:
+            raise ValueError(
+                f"{', '.join(wanted)}: random poses on the map need all of its cells in memory, "
+                f"which a tile store ({map_dir}) is not read into; pass the run folder's "
+                f"{MAP_FILE} (uplam map writes one for maps up to 2^25 cells) or start from a pose"
+            )
+    return global_map
+
+
+def _map_source(global_map: GlobalMap | WindowedGlobalMap) -> str:
+    """What metrics.json says was read: the tile store's path, or the kind of map."""
+    from uplam.localization import GlobalMap
+
+    store = getattr(global_map, "store", None)
+    if store is not None:
+        return f"tile store {store.path}"
+    return "ground-truth map" if isinstance(global_map, GlobalMap) else MAP_FILE
+
+
+def _remove_stale_seed_files(run_dir: Path, seeds: list[int]) -> None:
+    """Per-seed files an earlier run left in ``run_dir`` for seeds this run did not run: they
+    would sit beside a metrics.json that does not list them."""
+    keep = {f"seed{s}" for s in seeds}
+    for pattern in (
+        "trajectory_seed*.tum",
+        "trajectory_seed*.kitti",
+        "trajectory_seed*.npy",
+        "errors_seed*.csv",
+    ):
+        for path in run_dir.glob(pattern):
+            if path.is_file() and path.stem.split("_")[-1] not in keep:
+                path.unlink()
+
+
+def _open_global_map(
+    map_dir: str, dataset: Dataset, cfg: UplamConfig
+) -> GlobalMap | WindowedGlobalMap:
     from uplam.data.dataset import check_taxonomy, gt_map
     from uplam.localization import GlobalMap, SparseGlobalMap, TileStoreGlobalMap
 
@@ -289,7 +360,7 @@ def _load_global_map(
     if path.is_dir():
         path = path / MAP_FILE
     if not path.exists():
-        raise FileNotFoundError(f"map file does not exist: {path} (run 'uplam map' first)")
+        raise FileNotFoundError(f"map does not exist: {path} (run 'uplam map' first)")
     from uplam.mapping import PanopticMap
 
     panoptic_map = PanopticMap.load(path)

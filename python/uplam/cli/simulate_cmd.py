@@ -71,6 +71,17 @@ def simulate(
     except ConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    from uplam.classes import PAPER_TAXONOMY
+
+    if cfg.taxonomy().names != PAPER_TAXONOMY.names:
+        # the drive would declare the simulator's classes, not the configuration's
+        typer.echo(
+            "error: taxonomy: the simulator labels the paper's classes ("
+            f"{', '.join(PAPER_TAXONOMY.names)}); the configuration has "
+            f"{', '.join(cfg.taxonomy().names)}",
+            err=True,
+        )
+        raise typer.Exit(code=2)
     try:
         check_drive_folder(out, overwrite=overwrite)  # before the town is generated
     except (FileExistsError, OSError) as exc:

@@ -177,7 +177,11 @@ def fleet_map(
             "resolution_m": window.resolution,
         },
         "elapsed_s": {k: round(v, 3) for k, v in result.timings_s.items()},
-        "files": {k: v.name for k, v in files.items()},
+        # names inside the run folder; a store elsewhere (--store) by its absolute path
+        "files": {
+            k: v.name if v.resolve().parent == run_dir.resolve() else str(v.resolve())
+            for k, v in files.items()
+        },
     }
     if result.store is not None:
         disk = result.store.disk_bytes

@@ -120,16 +120,20 @@ class Localizer:
                 raise ValueError(
                     f"{name}: expected a callable taking a Frame, got {type(source).__name__}"
                 )
-        if (
-            isinstance(global_map, WindowedGlobalMap)
-            and not global_map.can_sample_cells
-            and self.config.localization.init_mode == "uniform"
-        ):
-            raise ValueError(
-                "localization.init_mode: 'uniform' places particles on all of the map's cells, "
-                f"which {type(global_map).__name__} does not hold in memory; start from a pose "
-                "(init_mode 'gaussian') or load the map into a SparseGlobalMap"
-            )
+        loc = self.config.localization
+        if isinstance(global_map, WindowedGlobalMap) and not global_map.can_sample_cells:
+            # the filters would refuse it only once the run has started
+            for name, on in (
+                ("localization.init_mode 'uniform'", loc.init_mode == "uniform"),
+                ("localization.injection", loc.injection.enabled),
+            ):
+                if on:
+                    raise ValueError(
+                        f"{name}: places particles on all of the map's cells, which "
+                        f"{type(global_map).__name__} does not hold in memory; start from a "
+                        "pose (init_mode 'gaussian', no injection) or load the map into a "
+                        "SparseGlobalMap"
+                    )
         self._local_maps = local_maps
         self._perception = perception
 

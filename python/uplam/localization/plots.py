@@ -117,14 +117,17 @@ def plot_trajectories_on_map(
     *,
     title: str = "",
     margin_m: float = 20.0,
-    max_side: int = 1600,
+    max_side: int = 1000,
 ) -> None:
     """The map around the runs with the reference trajectory (when known) and each seed's
-    estimate, as PNG. Cells without a class are white."""
+    estimate, as PNG (1100 pixels wide: the map raster of at most ``max_side`` pixels a side
+    is drawn at about one raster pixel per image pixel). Cells without a class are white; the
+    legend names the classes."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     from uplam.visualization.maps import colorize_classes
 
@@ -149,24 +152,40 @@ def plot_trajectories_on_map(
     x0, y0 = region.ix0 * res, region.iy0 * res
     extent = (x0, x0 + image.shape[1] * stride * res, y0, y0 + image.shape[0] * stride * res)
     aspect = image.shape[0] / max(image.shape[1], 1)
-    fig, ax = plt.subplots(figsize=(8.0, min(12.0, max(3.0, 8.0 * aspect)) + 0.6))
+    fig, ax = plt.subplots(figsize=(10.0, min(14.0, max(3.5, 9.0 * aspect)) + 0.8))
     ax.imshow(
         colorize_classes(image, taxonomy, image != VOID_ID),
         origin="lower",
         extent=extent,
         interpolation="nearest",
     )
+    handles = []
     if reference is not None:
-        ax.plot(reference[:, 0], reference[:, 1], color="black", lw=1.2, label="reference")
+        (line,) = ax.plot(
+            reference[:, 0], reference[:, 1], color="black", lw=2.4, alpha=0.55, zorder=2
+        )
+        line.set_label("reference")
+        handles.append(line)
     for run in runs:
         est = run.estimates
-        ax.plot(est[:, 0], est[:, 1], lw=1.0, ls="--", label=f"estimate, seed {run.seed}")
-    start = runs[0].estimates[0]
-    ax.plot(start[0], start[1], "o", color="tab:green", ms=5, label="start")
+        (line,) = ax.plot(
+            est[:, 0], est[:, 1], lw=1.0, zorder=3, label=f"estimate, seed {run.seed}"
+        )
+        handles.append(line)
+    start = reference[0] if reference is not None else runs[0].estimates[0]
+    (dot,) = ax.plot(start[0], start[1], "o", color="tab:green", ms=6, zorder=4)
+    dot.set_label("start (reference)" if reference is not None else "start (seed estimate)")
+    handles.append(dot)
+    shown = set(np.unique(image[image != VOID_ID]).tolist())
+    patches = [
+        Patch(facecolor=(c.color[0] / 255, c.color[1] / 255, c.color[2] / 255), label=c.name)
+        for c in taxonomy.classes
+        if c.id in shown
+    ]
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     if len(runs) <= 10:
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(handles=handles + patches, loc="upper right", fontsize=8)
     cell = f"{res * stride:g} m" if stride > 1 else f"{res:g} m"
     ax.set_title((title + "\n" if title else "") + f"map pixels of {cell}", fontsize=10)
     fig.tight_layout()
