@@ -304,7 +304,8 @@ def _load_global_map(
             raise ValueError(
                 f"{', '.join(wanted)}: random poses on the map need all of its cells in memory, "
                 f"which a tile store ({map_dir}) is not read into; pass the run folder's "
-                f"{MAP_FILE} (uplam map writes one for maps up to 2^25 cells) or start from a pose"
+                f"{MAP_FILE} if it has one (uplam map writes one for maps up to 2^25 cells), or "
+                "start from a pose"
             )
     return global_map
 

@@ -120,8 +120,8 @@ class ParticleFilter:
         if self.config.injection.enabled and not _can_sample_cells(global_map):
             raise ValueError(
                 "localization.injection: random particles are drawn from the map's cells, "
-                f"which {type(global_map).__name__} does not hold in memory; load the map into "
-                "a SparseGlobalMap or turn injection off"
+                f"which {type(global_map).__name__} does not hold in memory; turn injection off "
+                "or load the map: SparseGlobalMap.from_panoptic_map(TileStore(path).load())"
             )
         self.global_map = global_map
         self.options = ScoringOptions.from_config(self.config)

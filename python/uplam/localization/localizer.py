@@ -131,8 +131,8 @@ class Localizer:
                     raise ValueError(
                         f"{name}: places particles on all of the map's cells, which "
                         f"{type(global_map).__name__} does not hold in memory; start from a "
-                        "pose (init_mode 'gaussian', no injection) or load the map into a "
-                        "SparseGlobalMap"
+                        "pose (init_mode 'gaussian', no injection) or load the map: "
+                        "SparseGlobalMap.from_panoptic_map(TileStore(path).load())"
                     )
         self._local_maps = local_maps
         self._perception = perception
