@@ -339,3 +339,9 @@ def test_reach_and_class_census():
     gm = GlobalMap(GridWindow(0, 0, 2100, 2100, 0.1), classes, np.zeros((2100, 2100), np.int32), 4)
     assert gm.classes_present().tolist() == [1, 3]
     assert gm.classes_present() is gm.classes_present()  # computed once
+
+
+def test_a_dense_map_too_large_to_score_is_refused_before_allocating():
+    huge = GridWindow(0, 0, 65536, 65536, 0.1)  # 2^32 cells
+    with pytest.raises(ValueError, match="use a SparseGlobalMap"):
+        GlobalMap(huge, np.zeros((1, 1), np.uint8), np.zeros((1, 1), np.int32), 4)

@@ -63,6 +63,7 @@ class GlobalMap:
     def __post_init__(self) -> None:
         if not isinstance(self.window, GridWindow):
             raise ValueError(f"window: expected a GridWindow, got {type(self.window).__name__}")
+        _check_scorable(self.window)
         ny, nx = self.window.shape
         text = f"({ny}, {nx})"
         k = as_integer(self.num_classes, "num_classes")
@@ -107,6 +108,7 @@ class GlobalMap:
         its cells.
         """
         win = pm._check_window(window)
+        _check_scorable(win)  # before allocating the raster
         cells = pm.cells(method, probabilities=False)
         rows, cols = cells.iy - win.iy0, cells.ix - win.ix0
         inside = (rows >= 0) & (rows < win.ny) & (cols >= 0) & (cols < win.nx)
@@ -172,6 +174,17 @@ class GlobalMap:
             "window": (int(w.ix0), int(w.iy0), float(w.resolution)),
             "num_classes": self.num_classes,
         }
+
+
+def _check_scorable(window: GridWindow) -> None:
+    """Raise ValueError for a window the Rust scorer refuses (uplam-core `GlobalRaster::new`:
+    at most 2^29 cells a side, fewer than 2^32 - 1 in all)."""
+    if window.nx > 1 << 29 or window.ny > 1 << 29 or window.nx * window.ny >= (1 << 32) - 1:
+        raise ValueError(
+            f"window: {window.ny} x {window.nx} cells; a dense global map holds fewer than "
+            "2^32 - 1 cells (at most 2^29 a side): use a SparseGlobalMap, which scores in "
+            "windows around the particles"
+        )
 
 
 def _present_classes(classes: np.ndarray) -> np.ndarray:

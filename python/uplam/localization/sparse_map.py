@@ -3,7 +3,7 @@
 :class:`GlobalMap` is a dense raster over the map's bounding box (6 bytes per box cell with
 its packed labels), and the box of a long drive is far larger than what it observed: a 3 km
 diagonal drive has a box of 0.45 G cells (2.7 GB) for 1 % of observed cells, and a box of
-2^32 - 1 cells or more cannot be scored. :class:`SparseGlobalMap` keeps only the cells with
+2^32 - 1 cells or more is refused. :class:`SparseGlobalMap` keeps only the cells with
 a class (13 bytes each) and hands the particle filter dense windows around the particles
 (:class:`~uplam.localization.windowed_map.WindowedGlobalMap`), with the same scores.
 """
