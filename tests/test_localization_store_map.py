@@ -169,3 +169,29 @@ def test_localize_refuses_what_it_cannot_do_before_reading_frames(mapped, tmp_pa
     ]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["map_source"] == f"tile store {store.path}"
+
+
+def test_class_layers_read_only_what_the_class_needs(mapped, tmp_path):
+    from uplam.geometry import GridWindow
+
+    _, pm, store = mapped
+    w = pm.window()
+    part = GridWindow(w.ix0 + 5, w.iy0 - 3, w.nx // 2, w.ny // 3, w.resolution)
+    for method in ("evidential", "log-odds-softmax", "latest"):
+        for window in (w, part):
+            classes, instances = store.class_layers(method, window)
+            ref = store.layers(method, window, probabilities=False)
+            np.testing.assert_array_equal(classes, ref.classes)
+            np.testing.assert_array_equal(instances, ref.instances)
+    # a damaged chunk of an array the evidential class does not read is not read
+    broken = tmp_path / "broken.zarr"
+    shutil.copytree(store.path, broken)
+    chunk = next(p for p in sorted((broken / "log_odds" / "c").rglob("*")) if p.is_file())
+    chunk.write_bytes(b"junk")
+    from uplam.distributed import TileStore
+
+    damaged = TileStore(broken)
+    classes, _ = damaged.class_layers("evidential", w)
+    np.testing.assert_array_equal(classes, store.layers("evidential", w).classes)
+    with pytest.raises(TileStoreError):
+        damaged.class_layers("log-odds-softmax", w)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from uplam import __version__
-from uplam.classes import ClassTaxonomy
+from uplam.classes import VOID_ID, ClassTaxonomy
 from uplam.data.landmarks import LandmarkTable
 from uplam.distributed.partial import (
     CellBlock,
@@ -50,7 +50,9 @@ from uplam.mapping.panoptic_map import (
     MapLayers,
     PanopticMap,
     RawCells,
+    check_method,
 )
+from uplam.mapping.quantization import EVIDENCE_FRAC_BITS
 
 STORE_FORMAT = "uplam-tile-store"
 STORE_FORMAT_VERSION = 2
@@ -359,6 +361,32 @@ def write_map(
     return finalize_store(target, stats, panoptic_map.landmark_data)
 
 
+# The arrays a class layer needs per aggregator: the observed cells (counts), the sums the
+# class comes from, the landmark ids.
+_CLASS_ARRAYS: dict[str, tuple[str, ...]] = {
+    "evidential": ("counts", "evidence", "instances"),
+    "log-odds-softmax": ("counts", "log_odds", "instances"),
+    "latest": ("counts", "latest_alpha", "latest_timestamp", "instances"),
+}
+
+
+def _fill_neutral(cells: dict[str, np.ndarray], k: int) -> None:
+    """Add the cell arrays ``cells`` lacks with values every cell may hold: alpha 1 for each
+    class and measurement (evidence = counts quanta of one), log-odds 0, alpha 1, time 0."""
+    n = cells["counts"].shape[0]
+    counts = cells["counts"].astype(np.uint64)
+    neutral = {
+        "evidence": lambda: np.repeat(counts[:, None] << np.uint64(EVIDENCE_FRAC_BITS), k, axis=1),
+        "log_odds": lambda: np.zeros((n, k), np.int64),
+        "latest_alpha": lambda: np.ones((n, k), np.float32),
+        "latest_timestamp": lambda: np.zeros(n, np.float64),
+        "instances": lambda: np.zeros(n, np.int32),
+    }
+    for name, make in neutral.items():
+        if name not in cells:
+            cells[name] = make()
+
+
 class TileStore:
     """A complete tile store, opened for reading (see the module docstring).
 
@@ -579,6 +607,45 @@ class TileStore:
         """The raw cells of every stored tile that ``window`` touches (whole tiles; default:
         all), sorted by (iy, ix). Reads ``group_tiles`` x ``group_tiles`` tiles per call; every
         tile is checked against its checksum."""
+        return self._raw_cells(window, group_tiles, tuple(CELL_ARRAYS))
+
+    def class_layers(
+        self, method: str, window: GridWindow, *, group_tiles: int = 8
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(classes, instances)`` of ``method`` over ``window``, ``(ny, nx)`` uint8 (``VOID_ID``
+        unobserved) and int32: what :meth:`layers` gives, reading only the arrays that the
+        aggregator's class needs (e.g. 40 of the 96 bytes per cell of the evidential map);
+        those arrays' chunks are checked against their checksums."""
+        check_method(method)
+        w = self._check_window(window)
+        raw = self._raw_cells(w, group_tiles, _CLASS_ARRAYS[method])
+        try:
+            partial = PanopticMap.from_raw_cells(
+                raw,
+                self._taxonomy,
+                self.resolution,
+                self.tile_size,
+                self._landmarks,
+                track_radius_m=self._radius,
+            )
+        except ValueError as exc:
+            raise self._fail(f"invalid cell values ({exc})") from exc
+        # only `method` is right in this map (the other arrays hold neutral values): it never
+        # leaves this function
+        cells = partial.cells(method, probabilities=False)
+        rows, cols = cells.iy - w.iy0, cells.ix - w.ix0
+        inside = (rows >= 0) & (rows < w.ny) & (cols >= 0) & (cols < w.nx)
+        classes = np.full(w.shape, VOID_ID, np.uint8)
+        instances = np.zeros(w.shape, np.int32)
+        classes[rows[inside], cols[inside]] = cells.classes[inside]
+        instances[rows[inside], cols[inside]] = cells.instances[inside]
+        return classes, instances
+
+    def _raw_cells(
+        self, window: GridWindow | None, group_tiles: int, arrays: tuple[str, ...]
+    ) -> RawCells:
+        """:meth:`raw_cells` reading only ``arrays``; the others get neutral values of a cell
+        with its counts (alpha 1 for every class and measurement, log-odds 0, time 0)."""
         picked = self.tiles_in(window)
         if picked.size == 0:
             return empty_raw(self.num_classes)
@@ -590,8 +657,9 @@ class TileStore:
         ends = np.r_[starts[1:], picked.size]
         pieces: list[dict[str, np.ndarray]] = []
         for s, e in zip(starts, ends, strict=True):
-            pieces.append(self._read_group(picked[s:e], rel[s:e]))
-        out = {n: np.concatenate([p[n] for p in pieces]) for n in RAW_FIELDS}
+            pieces.append(self._read_group(picked[s:e], rel[s:e], arrays))
+        out = {n: np.concatenate([p[n] for p in pieces]) for n in ("ix", "iy", *arrays)}
+        _fill_neutral(out, self.num_classes)
         order = np.lexsort((out["ix"], out["iy"]))
         raw = RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
         used = np.unique(raw.instances[raw.instances > 0])
@@ -599,14 +667,16 @@ class TileStore:
             raise self._fail("instances hold landmark ids missing from the landmark table")
         return raw
 
-    def _read_group(self, picked: np.ndarray, rel: np.ndarray) -> dict[str, np.ndarray]:
+    def _read_group(
+        self, picked: np.ndarray, rel: np.ndarray, arrays: tuple[str, ...]
+    ) -> dict[str, np.ndarray]:
         """Cells of the tiles ``picked`` (their array-relative tile coords ``rel``), read as
-        one rectangle per array."""
+        one rectangle per array of ``arrays``."""
         t = self.tile_size
         c0, r0 = int(rel[:, 0].min()), int(rel[:, 1].min())
         c1, r1 = int(rel[:, 0].max()) + 1, int(rel[:, 1].max()) + 1
         dense: dict[str, np.ndarray] = {}
-        for name in CELL_ARRAYS:
+        for name in arrays:
             try:
                 dense[name] = np.asarray(self._array(name)[r0 * t : r1 * t, c0 * t : c1 * t])
             except TileStoreError:
@@ -622,6 +692,8 @@ class TileStore:
             lx, ly = int(cx) - c0, int(cy) - r0
             mask[ly, lx] = True
             for j, name in enumerate(CELL_ARRAYS):
+                if name not in dense:
+                    continue
                 block = dense[name][ly * t : (ly + 1) * t, lx * t : (lx + 1) * t]
                 if tile_checksum(block) != int(self._checksums[idx, j]):
                     tx, ty = (int(v) for v in self._tiles[idx])
@@ -642,7 +714,7 @@ class TileStore:
         ox = (self._origin[0] + c0) * t
         oy = (self._origin[1] + r0) * t
         out = {"ix": (cc + ox).astype(np.int64), "iy": (rr + oy).astype(np.int64)}
-        for name in CELL_ARRAYS:
+        for name in arrays:
             out[name] = dense[name][rr, cc]
         return out
 

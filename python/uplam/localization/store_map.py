@@ -83,4 +83,5 @@ class TileStoreGlobalMap(WindowedGlobalMap):
 
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
         window = GridWindow(x0, y0, x1 - x0 + 1, y1 - y0 + 1, self.resolution)
-        return GlobalMap.from_panoptic_map(self.store.load(window), self.method, window)
+        classes, instances = self.store.class_layers(self.method, window)
+        return GlobalMap(window, classes, instances, self.num_classes)
