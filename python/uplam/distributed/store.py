@@ -618,18 +618,7 @@ class TileStore:
         those arrays' chunks are checked against their checksums."""
         check_method(method)
         w = self._check_window(window)
-        raw = self._raw_cells(w, group_tiles, _CLASS_ARRAYS[method])
-        try:
-            partial = PanopticMap.from_raw_cells(
-                raw,
-                self._taxonomy,
-                self.resolution,
-                self.tile_size,
-                self._landmarks,
-                track_radius_m=self._radius,
-            )
-        except ValueError as exc:
-            raise self._fail(f"invalid cell values ({exc})") from exc
+        partial = self._map_of(self._raw_cells(w, group_tiles, _CLASS_ARRAYS[method]))
         # only `method` is right in this map (the other arrays hold neutral values): it never
         # leaves this function
         cells = partial.cells(method, probabilities=False)
@@ -721,7 +710,10 @@ class TileStore:
     def load(self, window: GridWindow | None = None) -> PanopticMap:
         """A :class:`PanopticMap` of the stored tiles ``window`` touches (default: all) with
         the whole landmark table."""
-        raw = self.raw_cells(window)
+        return self._map_of(self.raw_cells(window))
+
+    def _map_of(self, raw: RawCells) -> PanopticMap:
+        """A map of the store's raw cells with its taxonomy, grid and landmark table."""
         try:
             return PanopticMap.from_raw_cells(
                 raw,
