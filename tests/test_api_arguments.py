@@ -90,3 +90,16 @@ def test_a_name_of_a_missing_extra_says_which_extra(monkeypatch):
         monkeypatch.delitem(vars(uplam), attribute, raising=False)
     with pytest.raises(ModuleNotFoundError, match=r"needs the torch extra .*'uplam\[torch\]'"):
         _ = uplam.EvidentialSegmenter
+
+
+def test_text_arrays_are_not_taken_for_numbers():
+    from uplam._validation import as_array
+
+    # numpy would cast '0' to True and '7' to 7
+    with pytest.raises(ValueError, match="valid: expected numbers"):
+        as_array(np.array([["1", "0"], ["0", "1"]]), "valid", (2, 2), np.bool_)
+    with pytest.raises(ValueError, match="instance: expected numbers"):
+        as_array(np.array([b"7", b"2"]), "instance", (2,), np.int32)
+    with pytest.raises(ValueError, match="xy: expected numbers"):
+        as_array(np.array([1.0, "2"], dtype=object), "xy", (2,), np.float64)
+    assert as_array(np.array([1, 2.5], dtype=object), "xy", (2,), np.float64).tolist() == [1, 2.5]

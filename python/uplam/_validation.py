@@ -46,8 +46,11 @@ class LossyCastError(ValueError):
 
 def _check_lossless_cast(source: np.ndarray, target: np.dtype, name: str) -> None:
     """Raise ValueError when casting ``source`` to ``target`` would change a value."""
+    if target.kind in "biufc" and _holds_text(source):
+        # numpy casts text to numbers as it parses it ('7' -> 7) and any non-empty text to True
+        raise LossyCastError(f"{name}: expected numbers, got {source.dtype.name} values")
     if source.dtype == target or source.size == 0 or source.dtype.kind not in "biuf":
-        return  # nothing to cast, or left to numpy (which raises for non-numeric input)
+        return  # nothing to cast, or left to numpy (which raises for other non-numeric input)
     if target.kind in "iu":
         if source.dtype.kind == "f" and (
             not np.all(np.isfinite(source)) or not np.all(source == np.round(source))
@@ -69,6 +72,15 @@ def _check_lossless_cast(source: np.ndarray, target: np.dtype, name: str) -> Non
             overflow = np.isfinite(source) & ~np.isfinite(source.astype(target))
         if np.any(overflow):
             raise LossyCastError(f"{name}: finite values beyond the {target.name} range")
+
+
+def _holds_text(source: np.ndarray) -> bool:
+    """Strings, bytes, raw records or dates, or an object array holding any of them."""
+    if source.dtype.kind in "USVMm":
+        return True
+    if source.dtype.kind == "O":
+        return any(isinstance(v, str | bytes) for v in source.flat)
+    return False
 
 
 def as_pose(value: object, name: str) -> np.ndarray:
