@@ -238,3 +238,22 @@ def test_oxts_without_imu_calibration_raises(tmp_path: Path, date_dir: Path) -> 
     ds = KittiRawDataset(drive_dir)  # without oxts the Velodyne frame is the vehicle frame
     assert ds.calibration.T_vehicle_lidar == pytest.approx(np.eye(4))
     assert ds.gt_poses is None
+
+
+def test_calibration_numbers_and_timestamps_that_float_would_take_are_refused(tmp_path):
+    from uplam.datasets.kitti import parse_timestamps, read_calib_file
+
+    calib = tmp_path / "calib.txt"
+    calib.write_text("calib_time: 09-Jan-2012 13:57:47\nR: 1 0 0 0 1 0 0 0 1\n")
+    assert read_calib_file(calib)["R"].tolist() == [1, 0, 0, 0, 1, 0, 0, 0, 1]
+    for bad in ("nan", "inf", "1_0", "\uff11", "1e999"):
+        calib.write_text(f"R: 1 0 0 0 {bad} 0 0 0 1\n")
+        with pytest.raises(ValueError, match="not finite decimal numbers"):
+            read_calib_file(calib)
+    stamps = tmp_path / "timestamps.txt"
+    stamps.write_text("2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.074898194\n")
+    assert parse_timestamps(stamps)[1] > 0.1
+    for second in ("2011-09-26 13:02:25.964389445", "2011-09-26 13:02:25.000000000"):
+        stamps.write_text(f"2011-09-26 13:02:25.964389445\n{second}\n")
+        with pytest.raises(ValueError, match="is not after the line before"):
+            parse_timestamps(stamps)

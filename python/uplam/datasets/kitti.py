@@ -40,6 +40,7 @@ perception.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -62,11 +63,17 @@ EARTH_RADIUS_M = 6378137.0
 CAMERAS = ("image_00", "image_01", "image_02", "image_03")
 
 
+# A plain decimal number as calibration files write them (float() takes more: nan, inf, 1_0).
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
 def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
     """Parse a KITTI ``key: v1 v2 ...`` calibration file into float64 arrays.
 
     Non-numeric values (``calib_time``) are skipped. A missing file raises FileNotFoundError;
-    a line without ``:`` raises ValueError naming the file and line.
+    a line without ``:``, or numbers that are not finite plain decimals (``nan``, ``inf``,
+    ``1_0``, non-ASCII digits: Python's ``float`` takes them), raise ValueError naming the
+    file and line.
     """
     p = Path(path)
     values: dict[str, np.ndarray] = {}
@@ -77,9 +84,17 @@ def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
         if not sep:
             raise ValueError(f"{p}:{number}: expected 'key: values', got {line!r}")
         try:
-            values[key.strip()] = np.array([float(x) for x in rest.split()], dtype=np.float64)
+            numbers = [float(x) for x in rest.split()]
         except ValueError:
             continue  # calib_time and other text fields
+        odd = [
+            x
+            for x, v in zip(rest.split(), numbers, strict=True)
+            if not (_DECIMAL.fullmatch(x) and np.isfinite(v))
+        ]
+        if odd:
+            raise ValueError(f"{p}:{number}: {key.strip()}: not finite decimal numbers: {odd[:3]}")
+        values[key.strip()] = np.array(numbers, dtype=np.float64)
     return values
 
 
@@ -263,6 +278,10 @@ def parse_timestamps(path: str | Path) -> np.ndarray:
         if first is None:
             first = moment
         stamps.append((moment - first).total_seconds() + fraction)
+        if len(stamps) > 1 and stamps[-1] <= stamps[-2]:
+            # frames out of order or repeated: the latest-measurement map and the odometry
+            # would take the file's order as the drive's
+            raise ValueError(f"{p}:{number}: timestamp {text!r} is not after the line before")
     out = np.asarray(stamps, dtype=np.float64)
     return out - out[0] if out.size else out
 
