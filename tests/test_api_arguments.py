@@ -103,3 +103,17 @@ def test_text_arrays_are_not_taken_for_numbers():
     with pytest.raises(ValueError, match="xy: expected numbers"):
         as_array(np.array([1.0, "2"], dtype=object), "xy", (2,), np.float64)
     assert as_array(np.array([1, 2.5], dtype=object), "xy", (2,), np.float64).tolist() == [1, 2.5]
+
+
+def test_text_numbers_are_plain_finite_decimals(tmp_path):
+    from uplam._validation import decimal_numbers
+    from uplam.localization.trajectory import read_tum
+
+    assert decimal_numbers(["1", "-2.5", ".5", "3e-2"]) == [1.0, -2.5, 0.5, 0.03]
+    for bad in ("nan", "inf", "1_0", "\uff11", "1e999", "0x10", "one"):
+        with pytest.raises(ValueError, match="not a finite decimal number"):
+            decimal_numbers(["1", bad])
+    tum = tmp_path / "t.tum"
+    tum.write_text("0 0 0 0 0 0 0 1\n0.1 nan 0 0 0 0 0 1\n")
+    with pytest.raises(ValueError, match=r"t.tum:2: not a finite decimal number: 'nan'"):
+        read_tum(tum)

@@ -248,7 +248,7 @@ def test_calibration_numbers_and_timestamps_that_float_would_take_are_refused(tm
     assert read_calib_file(calib)["R"].tolist() == [1, 0, 0, 0, 1, 0, 0, 0, 1]
     for bad in ("nan", "inf", "1_0", "\uff11", "1e999"):
         calib.write_text(f"R: 1 0 0 0 {bad} 0 0 0 1\n")
-        with pytest.raises(ValueError, match="not finite decimal numbers"):
+        with pytest.raises(ValueError, match="not a finite decimal number"):
             read_calib_file(calib)
     stamps = tmp_path / "timestamps.txt"
     stamps.write_text("2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.074898194\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import operator
+import re
 from collections.abc import Sequence
 
 import numpy as np
@@ -38,6 +39,23 @@ def as_array(
     ):
         raise ValueError(f"{name}: expected shape {text}, got {arr.shape}")
     return np.ascontiguousarray(arr)
+
+
+# A plain decimal number as text files of poses and calibrations write it; Python's float()
+# takes more (nan, inf, 1_0, non-ASCII digits), none of which such a file means.
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def decimal_numbers(tokens: Sequence[str]) -> list[float]:
+    """The finite plain decimal numbers ``tokens`` spell; ValueError naming the first that is
+    not one (``nan``, ``inf``, ``1_0``, ``1e999``, words)."""
+    out = []
+    for token in tokens:
+        value = float(token) if _DECIMAL.fullmatch(token) else float("nan")
+        if not np.isfinite(value):
+            raise ValueError(f"not a finite decimal number: {token!r}")
+        out.append(value)
+    return out
 
 
 class LossyCastError(ValueError):

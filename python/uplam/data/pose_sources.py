@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uplam._validation import decimal_numbers
 from uplam.data.dataset import Dataset, gt_poses
 from uplam.references import import_reference
 
@@ -87,9 +88,9 @@ def load_pose_file(path: str | Path) -> np.ndarray:
         if not text or text.startswith("#"):
             continue
         try:
-            values = [float(v) for v in text.replace(",", " ").split()]
-        except ValueError:
-            raise ValueError(f"{p}:{lineno}: expected numbers, got {text[:60]!r}") from None
+            values = decimal_numbers(text.replace(",", " ").split())
+        except ValueError as exc:
+            raise ValueError(f"{p}:{lineno}: expected numbers, got {text[:60]!r} ({exc})") from None
         if len(values) == 12:
             values += [0.0, 0.0, 0.0, 1.0]
         elif len(values) != 16:

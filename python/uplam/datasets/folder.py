@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 from PIL import Image
 
-from uplam._validation import as_array, as_integer, as_pose, sequence_index
+from uplam._validation import as_array, as_integer, as_pose, decimal_numbers, sequence_index
 from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy
 from uplam.data import (
     Calibration,
@@ -440,7 +440,7 @@ def _read_text_rows(path: Path, columns: int, rows: int) -> np.ndarray:
                 f"{path}: line {k + 1}: expected {columns} numbers, got {len(parts)}"
             )
         try:
-            out[k] = [float(p) for p in parts]
+            out[k] = decimal_numbers(parts)
         except ValueError as exc:
             raise DriveFormatError(f"{path}: line {k + 1}: {exc}") from exc
     if not np.all(np.isfinite(out)):

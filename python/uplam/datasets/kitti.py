@@ -40,7 +40,6 @@ perception.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -50,7 +49,7 @@ from typing import ClassVar
 import numpy as np
 from PIL import Image
 
-from uplam._validation import sequence_index
+from uplam._validation import decimal_numbers, sequence_index
 from uplam.data.calibration import Calibration, CameraCalibration
 from uplam.data.frame import Frame
 from uplam.geometry.poses import invert_se3
@@ -61,10 +60,6 @@ IMU_TO_VELO = "calib_imu_to_velo.txt"
 KITTI_FRAME_PERIOD_S = 0.1
 EARTH_RADIUS_M = 6378137.0
 CAMERAS = ("image_00", "image_01", "image_02", "image_03")
-
-
-# A plain decimal number as calibration files write them (float() takes more: nan, inf, 1_0).
-_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
 def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
@@ -83,17 +78,15 @@ def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
         key, sep, rest = line.partition(":")
         if not sep:
             raise ValueError(f"{p}:{number}: expected 'key: values', got {line!r}")
+        tokens = rest.split()
         try:
-            numbers = [float(x) for x in rest.split()]
+            [float(x) for x in tokens]
         except ValueError:
             continue  # calib_time and other text fields
-        odd = [
-            x
-            for x, v in zip(rest.split(), numbers, strict=True)
-            if not (_DECIMAL.fullmatch(x) and np.isfinite(v))
-        ]
-        if odd:
-            raise ValueError(f"{p}:{number}: {key.strip()}: not finite decimal numbers: {odd[:3]}")
+        try:
+            numbers = decimal_numbers(tokens)
+        except ValueError as exc:
+            raise ValueError(f"{p}:{number}: {key.strip()}: {exc}") from None
         values[key.strip()] = np.array(numbers, dtype=np.float64)
     return values
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uplam._validation import decimal_numbers
 from uplam.io.atomic import atomic_write, atomic_write_text
 
 
@@ -98,7 +99,10 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         values = line.split()
         if len(values) != 8:
             raise ValueError(f"{path}:{n}: expected 8 numbers (t x y z qx qy qz qw)")
-        rows.append([float(v) for v in values])
+        try:
+            rows.append(decimal_numbers(values))
+        except ValueError as exc:
+            raise ValueError(f"{path}:{n}: {exc}") from None
     data = np.array(rows, dtype=np.float64).reshape(-1, 8)
     x, y, z, w = data[:, 4], data[:, 5], data[:, 6], data[:, 7]
     poses = np.tile(np.eye(4), (len(data), 1, 1))
