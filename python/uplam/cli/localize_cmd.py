@@ -280,7 +280,7 @@ def _load_global_map(
 ) -> GlobalMap | WindowedGlobalMap:
     """The map ``--map`` names, checked against the configuration (classes, resolution, what
     a windowed map cannot do) before any frame is read."""
-    from uplam.localization import GlobalMap
+    from uplam.localization.localizer import check_random_poses
 
     global_map = _open_global_map(map_dir, dataset, cfg)
     resolution = cfg.mapping.resolution_m
@@ -290,23 +290,7 @@ def _load_global_map(
             f"{resolution} m; use the map's configuration (--config MAPDIR/config.yaml) or "
             f"--set mapping.resolution_m={global_map.resolution}"
         )
-    loc = cfg.localization
-    if not isinstance(global_map, GlobalMap) and not global_map.can_sample_cells:
-        wanted = [
-            name
-            for name, on in (
-                ("localization.init_mode=uniform", loc.init_mode == "uniform"),
-                ("localization.injection.enabled", loc.injection.enabled),
-            )
-            if on
-        ]
-        if wanted:
-            raise ValueError(
-                f"{', '.join(wanted)}: random poses on the map need all of its cells in memory, "
-                f"which a tile store ({map_dir}) is not read into; pass the run folder's "
-                f"{MAP_FILE} if it has one (uplam map writes one for maps up to 2^25 cells), or "
-                "start from a pose"
-            )
+    check_random_poses(global_map, cfg.localization)
     return global_map
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from uplam._validation import as_pose
-from uplam.config.models import UplamConfig
+from uplam.config.models import LocalizationConfig, UplamConfig
 from uplam.data.dataset import Dataset, check_taxonomy, gt_poses
 from uplam.data.frame import Frame
 from uplam.data.perception_image import PerceptionImage
@@ -75,6 +75,30 @@ class LocalizationRun:
         return out
 
 
+def check_random_poses(
+    global_map: GlobalMap | WindowedGlobalMap, config: LocalizationConfig
+) -> None:
+    """Raise ValueError when ``config`` places particles on all of the map's cells (uniform
+    start, injection) and ``global_map`` does not hold them in memory (a tile store)."""
+    if isinstance(global_map, GlobalMap) or global_map.can_sample_cells:
+        return
+    wanted = [
+        name
+        for name, on in (
+            ("localization.init_mode=uniform", config.init_mode == "uniform"),
+            ("localization.injection.enabled", config.injection.enabled),
+        )
+        if on
+    ]
+    if wanted:
+        raise ValueError(
+            f"{', '.join(wanted)}: random poses on the map need all of its cells in memory, "
+            f"which {type(global_map).__name__} does not hold; start from a pose, or use the map "
+            "in memory: a run folder's map.npz (uplam map writes one for maps up to 2^25 "
+            "cells), or SparseGlobalMap.from_panoptic_map(TileStore(path).load())"
+        )
+
+
 class Localizer:
     """Runs the particle filter over a dataset.
 
@@ -120,20 +144,8 @@ class Localizer:
                 raise ValueError(
                     f"{name}: expected a callable taking a Frame, got {type(source).__name__}"
                 )
-        loc = self.config.localization
-        if isinstance(global_map, WindowedGlobalMap) and not global_map.can_sample_cells:
-            # the filters would refuse it only once the run has started
-            for name, on in (
-                ("localization.init_mode 'uniform'", loc.init_mode == "uniform"),
-                ("localization.injection", loc.injection.enabled),
-            ):
-                if on:
-                    raise ValueError(
-                        f"{name}: places particles on all of the map's cells, which "
-                        f"{type(global_map).__name__} does not hold in memory; start from a "
-                        "pose (init_mode 'gaussian', no injection) or load the map: "
-                        "SparseGlobalMap.from_panoptic_map(TileStore(path).load())"
-                    )
+        # the filters would refuse it only once the run has started
+        check_random_poses(global_map, self.config.localization)
         self._local_maps = local_maps
         self._perception = perception
 

@@ -147,13 +147,7 @@ class GlobalMap:
     def classes_in(self, window: GridWindow) -> np.ndarray:
         """(ny, nx) uint8 classes over ``window`` (same resolution; ``VOID_ID`` outside the
         map's window)."""
-        if not isinstance(window, GridWindow):
-            raise ValueError(f"window: expected a GridWindow, got {type(window).__name__}")
-        if not np.isclose(window.resolution, self.resolution, rtol=1e-9, atol=0.0):
-            raise ValueError(
-                f"window: resolution {window.resolution} m differs from the map's "
-                f"{self.resolution} m"
-            )
+        check_window_resolution(window, self.resolution)
         w = self.window
         out = np.full(window.shape, VOID_ID, np.uint8)
         x0, x1 = max(w.ix0, window.ix0), min(w.ix0 + w.nx, window.ix0 + window.nx)
@@ -174,6 +168,16 @@ class GlobalMap:
             "window": (int(w.ix0), int(w.iy0), float(w.resolution)),
             "num_classes": self.num_classes,
         }
+
+
+def check_window_resolution(window: object, resolution: float) -> None:
+    """Raise ValueError unless ``window`` is a GridWindow of ``resolution`` meters."""
+    if not isinstance(window, GridWindow):
+        raise ValueError(f"window: expected a GridWindow, got {type(window).__name__}")
+    if not np.isclose(window.resolution, resolution, rtol=1e-9, atol=0.0):
+        raise ValueError(
+            f"window: resolution {window.resolution} m differs from the map's {resolution} m"
+        )
 
 
 def _check_scorable(window: GridWindow) -> None:

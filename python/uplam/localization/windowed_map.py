@@ -27,7 +27,7 @@ import numpy as np
 from uplam._validation import as_integer
 from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
-from uplam.localization.maps import GlobalMap
+from uplam.localization.maps import GlobalMap, check_window_resolution
 
 # The scorer's limits on one dense window (uplam-core `GlobalRaster::new`: sides of at most
 # 2^29 cells, fewer than 2^32 - 1 cells in all).
@@ -35,15 +35,6 @@ MAX_WINDOW_SIDE = 1 << 29
 MAX_WINDOW_CELLS = (1 << 32) - 2
 # A margin this many cells wide or more is refused (it would overflow the cell arithmetic).
 _MAX_MARGIN_CELLS = float(1 << 40)
-
-
-def _check_resolution(window: GridWindow, resolution: float) -> None:
-    if not isinstance(window, GridWindow):
-        raise ValueError(f"window: expected a GridWindow, got {type(window).__name__}")
-    if not np.isclose(window.resolution, resolution, rtol=1e-9, atol=0.0):
-        raise ValueError(
-            f"window: resolution {window.resolution} m differs from the map's {resolution} m"
-        )
 
 
 class WindowedGlobalMap(ABC):
@@ -154,7 +145,7 @@ class WindowedGlobalMap(ABC):
     def classes_in(self, window: GridWindow) -> np.ndarray:
         """(ny, nx) uint8 classes over ``window`` (the map's resolution; ``VOID_ID`` beyond
         the extent), read without the cache: for figures of any part of the map."""
-        _check_resolution(window, self.resolution)
+        check_window_resolution(window, self.resolution)
         e = self.extent
         x0, y0 = max(window.ix0, e.ix0), max(window.iy0, e.iy0)
         x1 = min(window.ix0 + window.nx, e.ix0 + e.nx) - 1
