@@ -141,8 +141,50 @@ impl Locator {
         Some((tx, ty, (ly * self.div.t + lx) as u32))
     }
 
+    /// Pass 1 of locating a block of at most [`LOCATE_BLOCK`] points: validity and cell
+    /// coordinates, in a loop without branches that the compiler vectorizes. The cells equal
+    /// those of [`Locator::cell`]: the same products and divisions, and `floor` computed
+    /// exactly with float adds for `|x / res| < 2^51`; larger values are marked for
+    /// [`Locator::cell`] itself.
+    #[inline(always)]
+    fn block<S: RecordShape>(
+        &self,
+        shape: S,
+        points: &[f32],
+        alpha: &[f32],
+        log_odds: &[f32],
+        out: &mut BlockCells,
+    ) {
+        let k = shape.k();
+        let [r0, r1] = &self.rows;
+        let res = self.res;
+        let finite = |v: f32| (v.to_bits() & 0x7FFF_FFFF) < 0x7F80_0000;
+        for ((((p, a), q), (ix, iy)), state) in points
+            .chunks_exact(3)
+            .zip(alpha.chunks_exact(k))
+            .zip(log_odds.chunks_exact(k))
+            .zip(out.ix.iter_mut().zip(out.iy.iter_mut()))
+            .zip(out.state.iter_mut())
+        {
+            let mut ok = finite(p[0]) & finite(p[1]) & finite(p[2]);
+            for c in 0..k {
+                ok &= (a[c] >= 1.0) & (a[c] <= f32::MAX) & finite(q[c]);
+            }
+            let (px, py, pz) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let x = ((r0[0] * px + r0[1] * py) + r0[2] * pz) + r0[3];
+            let y = ((r1[0] * px + r1[1] * py) + r1[2] * pz) + r1[3];
+            let (qx, qy) = (x / res, y / res);
+            let small = (qx.abs() < SMALL_FLOOR) & (qy.abs() < SMALL_FLOOR);
+            *ix = small_floor(qx);
+            *iy = small_floor(qy);
+            // 0: invalid, 1: cell in ix / iy, 2: valid but far out (the exact scalar path)
+            *state = u8::from(ok) << u8::from(!small);
+        }
+    }
+
     /// Locate points `first .. first + out.len()`: their cells into `out`, their runs into
     /// `runs`; returns the number of invalid points.
+    #[inline(always)]
     fn chunk<S: RecordShape>(
         &self,
         shape: S,
@@ -152,40 +194,119 @@ impl Locator {
         runs: &mut Vec<Run>,
     ) -> u64 {
         let k = shape.k();
-        let end = first + out.len();
-        let points = input.points[3 * first..3 * end].chunks_exact(3);
-        let alpha = input.alpha[k * first..k * end].chunks_exact(k);
-        let log_odds = input.log_odds[k * first..k * end].chunks_exact(k);
         let mut invalid = 0u64;
         let mut open = false;
-        for (j, ((o, p), (a, q))) in out
-            .iter_mut()
-            .zip(points)
-            .zip(alpha.zip(log_odds))
-            .enumerate()
-        {
-            let Some((tx, ty, local)) = self.cell(p, a, q) else {
-                *o = INVALID;
-                invalid += 1;
-                open = false;
-                continue;
-            };
-            *o = local;
-            match runs.last_mut() {
-                Some(r) if open && r.tx == tx && r.ty == ty => r.len += 1,
-                _ => {
-                    runs.push(Run {
-                        tx,
-                        ty,
-                        start: (first + j) as u32,
-                        len: 1,
-                    });
-                    open = true;
+        let mut cells = BlockCells::new();
+        for (b, out) in out.chunks_mut(LOCATE_BLOCK).enumerate() {
+            let start = first + b * LOCATE_BLOCK;
+            let end = start + out.len();
+            let points = &input.points[3 * start..3 * end];
+            let alpha = &input.alpha[k * start..k * end];
+            let log_odds = &input.log_odds[k * start..k * end];
+            self.block(shape, points, alpha, log_odds, &mut cells);
+            for (j, o) in out.iter_mut().enumerate() {
+                let cell = match cells.state[j] {
+                    1 => {
+                        let (tx, lx) = self.div.split(cells.ix[j]);
+                        let (ty, ly) = self.div.split(cells.iy[j]);
+                        Some((tx, ty, (ly * self.div.t + lx) as u32))
+                    }
+                    0 => None,
+                    _ => self.cell(
+                        &points[3 * j..3 * j + 3],
+                        &alpha[k * j..k * (j + 1)],
+                        &log_odds[k * j..k * (j + 1)],
+                    ),
+                };
+                let Some((tx, ty, local)) = cell else {
+                    *o = INVALID;
+                    invalid += 1;
+                    open = false;
+                    continue;
+                };
+                *o = local;
+                match runs.last_mut() {
+                    Some(r) if open && r.tx == tx && r.ty == ty => r.len += 1,
+                    _ => {
+                        runs.push(Run {
+                            tx,
+                            ty,
+                            start: (start + j) as u32,
+                            len: 1,
+                        });
+                        open = true;
+                    }
                 }
             }
         }
         invalid
     }
+}
+
+/// Points per block of [`Locator::block`].
+const LOCATE_BLOCK: usize = 256;
+/// `|x| < 2^51`: the range of [`small_floor`].
+const SMALL_FLOOR: f64 = 2_251_799_813_685_248.0;
+
+/// `floor(x)` as an integer for `|x| < 2^51` (any bits otherwise), with float adds only,
+/// so it vectorizes without SSE4.1: adding `1.5 * 2^52` rounds `x` to the nearest integer
+/// (every float64 of that binade is an integer), which is then corrected down.
+#[inline(always)]
+fn small_floor(x: f64) -> i64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
+    let nearest = (x + MAGIC) - MAGIC;
+    let floor = nearest - if nearest > x { 1.0 } else { 0.0 };
+    ((floor + MAGIC).to_bits() as i64).wrapping_sub(MAGIC.to_bits() as i64)
+}
+
+/// Pass 1's results for one block: cell coordinates and a state per point.
+struct BlockCells {
+    ix: [i64; LOCATE_BLOCK],
+    iy: [i64; LOCATE_BLOCK],
+    state: [u8; LOCATE_BLOCK],
+}
+
+impl BlockCells {
+    fn new() -> Self {
+        BlockCells {
+            ix: [0; LOCATE_BLOCK],
+            iy: [0; LOCATE_BLOCK],
+            state: [0; LOCATE_BLOCK],
+        }
+    }
+}
+
+/// [`Locator::chunk`] for the widest vector unit of this CPU.
+fn locate_chunk<S: RecordShape>(
+    loc: &Locator,
+    shape: S,
+    input: &FrameInput<'_>,
+    first: usize,
+    out: &mut [u32],
+    runs: &mut Vec<Run>,
+) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked above)
+            return unsafe { locate_chunk_avx2(loc, shape, input, first, out, runs) };
+        }
+    }
+    loc.chunk(shape, input, first, out, runs)
+}
+
+/// [`Locator::chunk`] compiled for AVX2 (4 float64 per instruction instead of 2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn locate_chunk_avx2<S: RecordShape>(
+    loc: &Locator,
+    shape: S,
+    input: &FrameInput<'_>,
+    first: usize,
+    out: &mut [u32],
+    runs: &mut Vec<Run>,
+) -> u64 {
+    loc.chunk(shape, input, first, out, runs)
 }
 
 /// Step 1: the cells and runs of a frame's `n` points (`n < 2^32 - 1`, checked by the grid).
@@ -203,8 +324,7 @@ pub(super) fn locate(params: &GridParams, input: &FrameInput<'_>, n: usize) -> L
     let mut locals = vec![INVALID; n];
     if n <= CHUNK {
         let mut runs = Vec::new();
-        let invalid =
-            with_shape!(layout, shape => loc.chunk(shape, input, 0, &mut locals, &mut runs));
+        let invalid = with_shape!(layout, shape => locate_chunk(&loc, shape, input, 0, &mut locals, &mut runs));
         return Located {
             locals,
             runs,
@@ -217,7 +337,7 @@ pub(super) fn locate(params: &GridParams, input: &FrameInput<'_>, n: usize) -> L
         .map(|(c, out)| {
             let mut runs = Vec::new();
             let invalid =
-                with_shape!(layout, shape => loc.chunk(shape, input, c * CHUNK, out, &mut runs));
+                with_shape!(layout, shape => locate_chunk(&loc, shape, input, c * CHUNK, out, &mut runs));
             (runs, invalid)
         })
         .collect();
@@ -541,6 +661,137 @@ mod tests {
         }
         let want: Vec<u32> = (3..5).chain(10..80).chain(100..101).collect();
         assert_eq!(all, want);
+    }
+
+    /// Every point located by the blocks as by [`Locator::cell`] one at a time.
+    fn assert_blocks_match_scalar(points: &[f32], alpha: &[f32], log_odds: &[f32], pose: [f64; 4]) {
+        let k = 2;
+        let n = points.len() / 3;
+        let params = GridParams::new(0.1, 64, k).unwrap_or_else(|e| panic!("{e}"));
+        let rotation = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), pose[3]);
+        let input = FrameInput {
+            points,
+            pose_world_lidar: nalgebra::IsometryMatrix3::from_parts(
+                nalgebra::Translation3::new(pose[0], pose[1], pose[2]),
+                rotation,
+            ),
+            alpha,
+            log_odds,
+            instances: None,
+            timestamp: 0.0,
+        };
+        let loc = locate(&params, &input, n);
+        let m = input.pose_world_lidar.to_homogeneous();
+        let scalar = Locator {
+            rows: [
+                [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)]],
+                [m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)]],
+            ],
+            res: params.resolution,
+            div: TileDiv::new(params.tile_size),
+        };
+        let mut tiles = vec![None; n];
+        for r in &loc.runs {
+            for i in r.start..r.start + r.len {
+                tiles[i as usize] = Some((r.tx, r.ty));
+            }
+        }
+        let mut invalid = 0;
+        for i in 0..n {
+            let want = scalar.cell(
+                &points[3 * i..3 * i + 3],
+                &alpha[k * i..k * (i + 1)],
+                &log_odds[k * i..k * (i + 1)],
+            );
+            invalid += u64::from(want.is_none());
+            let got = tiles[i].map(|(tx, ty)| (tx, ty, loc.locals[i]));
+            assert_eq!(got, want, "point {i}: {:?}", &points[3 * i..3 * i + 3]);
+            if want.is_none() {
+                assert_eq!(loc.locals[i], INVALID);
+            }
+        }
+        assert_eq!(loc.invalid, invalid);
+    }
+
+    #[test]
+    fn blocks_locate_edge_values_like_the_scalar_path() {
+        // cell boundaries (x / res near integers), signs, far-out points (|x / res| >= 2^51,
+        // the scalar path, and beyond 2^62: invalid), non-finite and out-of-range values
+        let xs: Vec<f32> = vec![
+            0.0,
+            -0.0,
+            0.1,
+            -0.1,
+            0.3,
+            -0.3,
+            0.7,
+            6.4,
+            -6.4,
+            6.3999996,
+            -6.4000006,
+            1e-30,
+            -1e-30,
+            1e14,
+            -1e14,
+            3e14,
+            -3e14,
+            5e17,
+            -5e17,
+            1e30,
+            -1e30,
+            f32::MAX,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            123.45,
+            -98.76,
+        ];
+        let n = xs.len() * xs.len();
+        let mut points = Vec::with_capacity(3 * n);
+        for &x in &xs {
+            for &y in &xs {
+                points.extend_from_slice(&[x, y, 0.5]);
+            }
+        }
+        let mut alpha = vec![2.0f32; 2 * n];
+        let mut log_odds = vec![0.5f32; 2 * n];
+        alpha[2 * 3] = 0.5;
+        alpha[2 * 5 + 1] = f32::NAN;
+        alpha[2 * 7] = f32::INFINITY;
+        log_odds[2 * 9 + 1] = f32::NEG_INFINITY;
+        log_odds[2 * 11] = f32::NAN;
+        for pose in [
+            [0.0, 0.0, 0.0, 0.0],
+            [-3.0, 7.5, 1.0, 0.7],
+            [1e13, -1e13, 0.0, -2.0],
+        ] {
+            assert_blocks_match_scalar(&points, &alpha, &log_odds, pose);
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        #[test]
+        fn blocks_locate_like_the_scalar_path(
+            seed_points in proptest::collection::vec(-60.0f32..60.0, 3..3000),
+            scale in proptest::sample::select(vec![1.0f32, 1e3, 1e9, 1e16]),
+            pose in (-1e4f64..1e4, -1e4f64..1e4, -5.0f64..5.0, -3.2f64..3.2),
+            bad in proptest::collection::vec(0usize..4000, 0..20),
+        ) {
+            let n = seed_points.len() / 3;
+            let mut points: Vec<f32> = seed_points[..3 * n].iter().map(|v| v * scale).collect();
+            let mut alpha = vec![1.5f32; 2 * n];
+            let log_odds = vec![-0.25f32; 2 * n];
+            for &b in &bad {
+                let i = b % n;
+                if b % 2 == 0 {
+                    points[3 * i + b % 3] = f32::NAN;
+                } else {
+                    alpha[2 * i] = 0.0;
+                }
+            }
+            assert_blocks_match_scalar(&points, &alpha, &log_odds, [pose.0, pose.1, pose.2, pose.3]);
+        }
     }
 
     #[test]
