@@ -114,6 +114,15 @@ def test_corrupt_chunk_raises(store):
     chunk.write_bytes(bytes(data))
     with pytest.raises(TileStoreError, match="evidence"):
         TileStore(store.path).load()
+    # also where zarr reads the chunks (stores whose chunks the store does not decode itself)
+    through_zarr = TileStore(store.path)
+    through_zarr._chunk_dirs = dict.fromkeys(through_zarr._chunk_dirs)
+    with pytest.raises(TileStoreError, match="evidence"):
+        through_zarr.load()
+    chunk.write_bytes(b"junk")
+    for s in (TileStore(store.path), through_zarr):
+        with pytest.raises(TileStoreError, match=r"evidence.*cannot be decoded, corrupt"):
+            s.class_layers("evidential", s.window())
 
 
 def test_swapped_chunk_is_detected(store):
@@ -175,3 +184,143 @@ def test_empty_map(tmp_path):
     assert st.load().num_cells == 0
     layers = st.layers("evidential", GridWindow(0, 0, 3, 2, 0.1))
     assert layers.classes.shape == (2, 3) and not layers.observed.any()
+
+
+def _random_raw(rng, k: int = 4):
+    """Random raw cells (about 60 % of an 80 x 60 box around the origin) whose class sums
+    tie often and reach their bounds (saturation), with landmark ids 0..3."""
+    from uplam.mapping.panoptic_map import RawCells
+    from uplam.mapping.quantization import (
+        ALPHA_MAX,
+        EVIDENCE_FRAC_BITS,
+        LOG_ODDS_FRAC_BITS,
+        LOG_ODDS_MAX,
+    )
+
+    iy, ix = np.divmod(np.flatnonzero(rng.random(80 * 60) < 0.6), 80)
+    ix, iy = ix.astype(np.int64) - 40, iy.astype(np.int64) - 30
+    m = ix.size
+    n = rng.integers(1, 4, m).astype(np.uint32)
+    unit = np.uint64(1 << EVIDENCE_FRAC_BITS)
+    evidence = n[:, None].astype(np.uint64) * unit * rng.integers(1, 4, (m, k)).astype(np.uint64)
+    top = n[:, None].astype(np.uint64) * unit * np.uint64(int(ALPHA_MAX))
+    evidence = np.where(rng.random((m, k)) < 0.05, top, evidence)
+    lo_unit = np.int64(1 << LOG_ODDS_FRAC_BITS)
+    log_odds = n[:, None].astype(np.int64) * lo_unit * rng.integers(-2, 3, (m, k))
+    bound = n[:, None].astype(np.int64) * lo_unit * np.int64(int(LOG_ODDS_MAX))
+    log_odds = np.where(rng.random((m, k)) < 0.05, -bound, log_odds)
+    log_odds = np.where(rng.random((m, k)) < 0.05, bound, log_odds)
+    alpha = rng.choice(np.array([1.0, 2.0, 2.5, ALPHA_MAX], np.float32), (m, k))
+    return RawCells(
+        ix=ix,
+        iy=iy,
+        counts=n,
+        evidence=evidence,
+        log_odds=log_odds,
+        latest_alpha=alpha,
+        latest_timestamp=rng.choice([0.0, 1.5, 3.0], m),
+        instances=np.where(rng.random(m) < 0.2, rng.integers(1, 4, m), 0).astype(np.int32),
+    )
+
+
+def _landmarks(ids):
+    from uplam.mapping.landmarks import LandmarkData
+
+    n = len(ids)
+    return LandmarkData(
+        ids=np.asarray(ids, np.int64),
+        class_ids=np.full(n, 2, np.uint8),
+        point_sums=np.ones((n, 3)),
+        num_points=np.ones(n, np.int64),
+        observations=np.ones(n, np.int64),
+    )
+
+
+def _write_raw(raw, path, tile_size: int = 8):
+    """A store of ``raw`` as it is, unchecked (``write_map`` needs a valid map)."""
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.distributed.partial import CellBlock, GridSpec, group_by_block, take_rows
+    from uplam.distributed.store import create_store, finalize_store, write_block
+
+    grid = GridSpec(0.1, tile_size, 4, 2)
+    raw, blocks, offsets = group_by_block(raw, grid)
+    tx, ty = np.floor_divide(raw.ix, tile_size), np.floor_divide(raw.iy, tile_size)
+    target = create_store(
+        path, grid, PAPER_TAXONOMY, (int(tx.min()), int(ty.min()), int(tx.max()), int(ty.max()))
+    )
+    stats = [
+        write_block(
+            target,
+            CellBlock(
+                (int(blocks[b, 0]), int(blocks[b, 1])),
+                take_rows(raw, slice(int(offsets[b]), int(offsets[b + 1]))),
+            ),
+        )
+        for b in range(blocks.shape[0])
+    ]
+    return finalize_store(target, stats, _landmarks([1, 2, 3]))
+
+
+def test_class_layers_equal_the_maps_classes_with_ties(tmp_path):
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+
+    rng = np.random.default_rng(7)
+    raw = _random_raw(rng)
+    pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, 8, _landmarks([1, 2, 3]))
+    store = write_map(pm, tmp_path / "random.zarr", block_tiles=2)
+    # the same store read through zarr (the path for chunks this module does not decode)
+    through_zarr = TileStore(store.path)
+    through_zarr._chunk_dirs = dict.fromkeys(through_zarr._chunk_dirs)
+    full = pm.window()
+    windows = [full, GridWindow(full.ix0 - 9, full.iy0 - 9, 5, 5, 0.1)]
+    for _ in range(12):
+        nx, ny = (int(v) for v in rng.integers(1, 70, 2))
+        ix0 = int(rng.integers(full.ix0 - 20, full.ix0 + full.nx))
+        iy0 = int(rng.integers(full.iy0 - 20, full.iy0 + full.ny))
+        windows.append(GridWindow(ix0, iy0, nx, ny, 0.1))
+    for method in ("evidential", "log-odds-softmax", "latest"):
+        for w in windows:
+            ref = pm.layers(method, w, probabilities=False)
+            for s in (store, through_zarr):
+                classes, instances = s.class_layers(method, w, group_tiles=3)
+                np.testing.assert_array_equal(classes, ref.classes)
+                np.testing.assert_array_equal(instances, ref.instances)
+                assert classes.dtype == np.uint8 and instances.dtype == np.int32
+
+
+def test_class_layers_refuse_values_a_map_refuses(tmp_path):
+    from dataclasses import replace
+
+    rng = np.random.default_rng(1)
+    raw = _random_raw(rng)
+    bad = {
+        "evidential": ("evidence", lambda a: np.where(np.arange(a.shape[0])[:, None] == 5, 0, a)),
+        "log-odds-softmax": (
+            "log_odds",
+            lambda a: np.where(np.arange(a.shape[0])[:, None] == 5, np.iinfo(np.int64).min, a),
+        ),
+        "latest": ("latest_alpha", lambda a: np.where(np.arange(a.shape[0])[:, None] == 5, 0.5, a)),
+    }
+    for method, (name, damage) in bad.items():
+        broken = replace(raw, **{name: damage(getattr(raw, name)).astype(getattr(raw, name).dtype)})
+        store = _write_raw(broken, tmp_path / f"{method}.zarr")
+        for s in (store, TileStore(store.path)):
+            with pytest.raises(TileStoreError, match=f"invalid cell values.*{name}"):
+                s.class_layers(method, s.window())
+        with pytest.raises(TileStoreError, match="invalid cell values"):
+            store.load()
+        # another aggregator's class does not read the damaged array
+        other = "latest" if method != "latest" else "evidential"
+        np.testing.assert_array_equal(
+            store.class_layers(other, store.window())[0],
+            _write_raw(raw, tmp_path / f"ok-{method}.zarr").class_layers(other, store.window())[0],
+        )
+    timestamps = replace(raw, latest_timestamp=np.where(np.arange(len(raw)) == 3, np.nan, 0.0))
+    store = _write_raw(timestamps, tmp_path / "timestamps.zarr")
+    with pytest.raises(TileStoreError, match="latest_timestamp"):
+        store.class_layers("latest", store.window())
+    ids = replace(raw, instances=np.where(np.arange(len(raw)) == 3, -2, 0).astype(np.int32))
+    store = _write_raw(ids, tmp_path / "ids.zarr")
+    with pytest.raises(TileStoreError, match="negative landmark id"):
+        store.class_layers("evidential", store.window())

@@ -52,7 +52,13 @@ from uplam.mapping.panoptic_map import (
     RawCells,
     check_method,
 )
-from uplam.mapping.quantization import EVIDENCE_FRAC_BITS
+from uplam.mapping.quantization import (
+    ALPHA_MAX,
+    EVIDENCE_FRAC_BITS,
+    LOG_ODDS_FRAC_BITS,
+    LOG_ODDS_MAX,
+    MAX_CELL_COUNT,
+)
 
 STORE_FORMAT = "uplam-tile-store"
 STORE_FORMAT_VERSION = 2
@@ -361,8 +367,13 @@ def write_map(
     return finalize_store(target, stats, panoptic_map.landmark_data)
 
 
-# The arrays a class layer needs per aggregator: the observed cells (counts), the sums the
-# class comes from, the landmark ids.
+# Per aggregator: the array whose argmax over the classes is a cell's class, and the arrays a
+# class layer reads (the observed cells, that array, the values checked with it, the ids).
+_CLASS_SOURCE: dict[str, str] = {
+    "evidential": "evidence",
+    "log-odds-softmax": "log_odds",
+    "latest": "latest_alpha",
+}
 _CLASS_ARRAYS: dict[str, tuple[str, ...]] = {
     "evidential": ("counts", "evidence", "instances"),
     "log-odds-softmax": ("counts", "log_odds", "instances"),
@@ -370,21 +381,61 @@ _CLASS_ARRAYS: dict[str, tuple[str, ...]] = {
 }
 
 
-def _fill_neutral(cells: dict[str, np.ndarray], k: int) -> None:
-    """Add the cell arrays ``cells`` lacks with values every cell may hold: alpha 1 for each
-    class and measurement (evidence = counts quanta of one), log-odds 0, alpha 1, time 0."""
-    n = cells["counts"].shape[0]
-    counts = cells["counts"].astype(np.uint64)
-    neutral = {
-        "evidence": lambda: np.repeat(counts[:, None] << np.uint64(EVIDENCE_FRAC_BITS), k, axis=1),
-        "log_odds": lambda: np.zeros((n, k), np.int64),
-        "latest_alpha": lambda: np.ones((n, k), np.float32),
-        "latest_timestamp": lambda: np.zeros(n, np.float64),
-        "instances": lambda: np.zeros(n, np.int32),
-    }
-    for name, make in neutral.items():
-        if name not in cells:
-            cells[name] = make()
+def _invalid_values(cells: dict[str, np.ndarray]) -> str | None:
+    """Why ``PanopticGrid.from_raw`` would refuse these observed cells (only the arrays
+    ``cells`` holds are checked), or None: counts above ``MAX_CELL_COUNT``; evidence sums out
+    of ``[n, n * ALPHA_MAX]`` alpha, log-odds sums beyond ``n * LOG_ODDS_MAX`` (``n``
+    measurements); latest alpha outside ``[1, ALPHA_MAX]`` or not finite; timestamps not
+    finite; negative landmark ids."""
+    n = cells["counts"].astype(np.uint64)[:, None]
+    if np.any(n > MAX_CELL_COUNT):
+        return f"counts: a count above {MAX_CELL_COUNT}"
+    if "evidence" in cells:
+        # whole quanta: alpha 1 and ALPHA_MAX (2^20) are exact in 2^-EVIDENCE_FRAC_BITS
+        unit = np.uint64(1 << EVIDENCE_FRAC_BITS)
+        ev = cells["evidence"]
+        if np.any(ev < n * unit) or np.any(ev > n * (unit * np.uint64(int(ALPHA_MAX)))):
+            return "evidence: a sum impossible for the cell's measurement count"
+    if "log_odds" in cells:
+        # n * 2^38 < 2^62 fits int64; comparing both signs also refuses -2^63
+        bound = n.astype(np.int64) * np.int64(int(LOG_ODDS_MAX) << LOG_ODDS_FRAC_BITS)
+        lo = cells["log_odds"]
+        if np.any(lo > bound) or np.any(lo < -bound):
+            return "log_odds: a sum beyond what the cell's measurements can give"
+    if "latest_alpha" in cells:
+        alpha = cells["latest_alpha"]
+        if not np.all((alpha >= 1.0) & (alpha <= ALPHA_MAX)):  # NaN fails both
+            return f"latest_alpha: an alpha outside [1, {ALPHA_MAX}]"
+    if "latest_timestamp" in cells and not np.all(np.isfinite(cells["latest_timestamp"])):
+        return "latest_timestamp: a timestamp that is not finite"
+    if "instances" in cells and np.any(cells["instances"] < 0):
+        return "instances: a negative landmark id"
+    return None
+
+
+def _chunk_dir(group: Any, arr: Any) -> Path | None:
+    """The folder of ``arr``'s chunk files when its chunks can be decoded without zarr's
+    read path: a local store, fill value 0 and the codecs :func:`create_store` writes
+    (little-endian bytes, then Blosc); None otherwise (zarr then reads them).
+
+    zarr spends about 0.3 ms per chunk of a selection (and as much per absent chunk) where
+    reading and decoding a tile's chunk takes 0.07 ms; a window reads hundreds of chunks.
+    """
+    from zarr.codecs import BloscCodec, BytesCodec
+    from zarr.storage import LocalStore
+
+    meta = arr.metadata
+    codecs = tuple(getattr(meta, "codecs", ()))
+    if (
+        not isinstance(group.store, LocalStore)
+        or len(codecs) != 2
+        or not isinstance(codecs[0], BytesCodec)
+        or getattr(codecs[0].endian, "value", None) != "little"
+        or not isinstance(codecs[1], BloscCodec)
+        or meta.fill_value != 0
+    ):
+        return None
+    return Path(group.store.root) / arr.path
 
 
 class TileStore:
@@ -453,6 +504,8 @@ class TileStore:
         if self._taxonomy.num_classes != self._grid.num_classes:
             raise self._fail("taxonomy and num_classes disagree")
         t, k = self._grid.tile_size, self._grid.num_classes
+        self._cell_arrays: dict[str, Any] = {}
+        self._chunk_dirs: dict[str, Path | None] = {}
         for name, (dtype, per_class) in CELL_ARRAYS.items():
             arr = self._array(name)
             want = (self._shape[1] * t, self._shape[0] * t) + ((k,) if per_class else ())
@@ -462,6 +515,9 @@ class TileStore:
                     f"array {name} is {arr.dtype} {arr.shape} in chunks {arr.chunks}, expected "
                     f"{np.dtype(dtype)} {want} in chunks {chunks}"
                 )
+            # opening an array reads its metadata file: once, not per window
+            self._cell_arrays[name] = arr
+            self._chunk_dirs[name] = _chunk_dir(self._group, arr)
         return dict(header)
 
     def _array(self, name: str) -> Any:
@@ -605,9 +661,11 @@ class TileStore:
 
     def raw_cells(self, window: GridWindow | None = None, *, group_tiles: int = 8) -> RawCells:
         """The raw cells of every stored tile that ``window`` touches (whole tiles; default:
-        all), sorted by (iy, ix). Reads ``group_tiles`` x ``group_tiles`` tiles per call; every
-        tile is checked against its checksum."""
-        return self._raw_cells(window, group_tiles, tuple(CELL_ARRAYS))
+        all), sorted by (iy, ix). Every tile is checked against its checksum. Chunks are
+        decoded here, one file per tile and array, or where this module cannot decode them
+        (see :func:`_chunk_dir`) read by zarr ``group_tiles`` x ``group_tiles`` tiles per
+        call."""
+        return self._raw_cells(window, group_tiles)
 
     def class_layers(
         self, method: str, window: GridWindow, *, group_tiles: int = 8
@@ -615,29 +673,45 @@ class TileStore:
         """``(classes, instances)`` of ``method`` over ``window``, ``(ny, nx)`` uint8 (``VOID_ID``
         unobserved) and int32: what :meth:`layers` gives, reading only the arrays that the
         aggregator's class needs (e.g. 40 of the 96 bytes per cell of the evidential map);
-        those arrays' chunks are checked against their checksums."""
+        those arrays' chunks are checked against their checksums, their values as a map
+        checks them."""
         check_method(method)
         w = self._check_window(window)
-        partial = self._map_of(self._raw_cells(w, group_tiles, _CLASS_ARRAYS[method]))
-        # only `method` is right in this map (the other arrays hold neutral values): it never
-        # leaves this function
-        cells = partial.cells(method, probabilities=False)
-        rows, cols = cells.iy - w.iy0, cells.ix - w.ix0
-        inside = (rows >= 0) & (rows < w.ny) & (cols >= 0) & (cols < w.nx)
         classes = np.full(w.shape, VOID_ID, np.uint8)
         instances = np.zeros(w.shape, np.int32)
-        classes[rows[inside], cols[inside]] = cells.classes[inside]
-        instances[rows[inside], cols[inside]] = cells.instances[inside]
+        cells = self._read_cells(w, group_tiles, _CLASS_ARRAYS[method])
+        if cells is None:
+            return classes, instances
+        reason = _invalid_values(cells)
+        if reason is not None:
+            raise self._fail(f"invalid cell values ({reason})")
+        rows, cols = cells["iy"] - w.iy0, cells["ix"] - w.ix0
+        inside = (rows >= 0) & (rows < w.ny) & (cols >= 0) & (cols < w.nx)
+        rows, cols = rows[inside], cols[inside]
+        # the map's class (uplam-core grid::aggregate): the argmax of the integer sums or of
+        # the latest alpha, the first maximum (smallest class id) on ties, as np.argmax; no
+        # PanopticMap is built, which took most of a window's time
+        classes[rows, cols] = np.argmax(cells[_CLASS_SOURCE[method]][inside], axis=1)
+        instances[rows, cols] = cells["instances"][inside]
         return classes, instances
 
-    def _raw_cells(
+    def _raw_cells(self, window: GridWindow | None, group_tiles: int) -> RawCells:
+        """:meth:`raw_cells`."""
+        cells = self._read_cells(window, group_tiles, tuple(CELL_ARRAYS))
+        if cells is None:
+            return empty_raw(self.num_classes)
+        order = np.lexsort((cells["ix"], cells["iy"]))
+        return RawCells(**{n: np.ascontiguousarray(cells[n][order]) for n in RAW_FIELDS})
+
+    def _read_cells(
         self, window: GridWindow | None, group_tiles: int, arrays: tuple[str, ...]
-    ) -> RawCells:
-        """:meth:`raw_cells` reading only ``arrays``; the others get neutral values of a cell
-        with its counts (alpha 1 for every class and measurement, log-odds 0, time 0)."""
+    ) -> dict[str, np.ndarray] | None:
+        """``ix``, ``iy`` and ``arrays`` of the observed cells of every stored tile ``window``
+        touches, in tile order (None: no tile); ``group_tiles`` x ``group_tiles`` tiles per
+        read; landmark ids are checked against the landmark table."""
         picked = self.tiles_in(window)
         if picked.size == 0:
-            return empty_raw(self.num_classes)
+            return None
         rel = self._tiles[picked] - np.asarray(self._origin)
         groups = rel // group_tiles
         order = np.lexsort((groups[:, 0], groups[:, 1]))
@@ -648,64 +722,94 @@ class TileStore:
         for s, e in zip(starts, ends, strict=True):
             pieces.append(self._read_group(picked[s:e], rel[s:e], arrays))
         out = {n: np.concatenate([p[n] for p in pieces]) for n in ("ix", "iy", *arrays)}
-        _fill_neutral(out, self.num_classes)
-        order = np.lexsort((out["ix"], out["iy"]))
-        raw = RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
-        used = np.unique(raw.instances[raw.instances > 0])
+        ids = out["instances"]
+        used = np.unique(ids[ids > 0])
         if used.size and not np.all(np.isin(used, self._landmarks.ids)):
             raise self._fail("instances hold landmark ids missing from the landmark table")
-        return raw
+        return out
 
     def _read_group(
         self, picked: np.ndarray, rel: np.ndarray, arrays: tuple[str, ...]
     ) -> dict[str, np.ndarray]:
-        """Cells of the tiles ``picked`` (their array-relative tile coords ``rel``), read as
-        one rectangle per array of ``arrays``."""
+        """Cells of the tiles ``picked`` (their array-relative tile coords ``rel``) from the
+        arrays ``arrays``, tile after tile (each in row-major order); every tile's blocks are
+        checked against their checksums and its cell count."""
         t = self.tile_size
-        c0, r0 = int(rel[:, 0].min()), int(rel[:, 1].min())
-        c1, r1 = int(rel[:, 0].max()) + 1, int(rel[:, 1].max()) + 1
-        dense: dict[str, np.ndarray] = {}
-        for name in arrays:
-            try:
-                dense[name] = np.asarray(self._array(name)[r0 * t : r1 * t, c0 * t : c1 * t])
-            except TileStoreError:
-                raise
-            except Exception as exc:
-                tx, ty = self._origin
-                raise self._fail(
-                    f"array {name}: chunks of tiles tx {c0 + tx}..{c1 - 1 + tx}, ty "
-                    f"{r0 + ty}..{r1 - 1 + ty} cannot be decoded, corrupt ({exc})"
-                ) from exc
-        mask = np.zeros(((r1 - r0), (c1 - c0)), bool)
-        for idx, (cx, cy) in zip(picked, rel, strict=True):
-            lx, ly = int(cx) - c0, int(cy) - r0
-            mask[ly, lx] = True
+        blocks = {name: self._tile_blocks(name, picked, rel) for name in arrays}
+        out: dict[str, list[np.ndarray]] = {n: [] for n in ("ix", "iy", *arrays)}
+        for i, (idx, (cx, cy)) in enumerate(zip(picked, rel, strict=True)):
             for j, name in enumerate(CELL_ARRAYS):
-                if name not in dense:
+                if name not in blocks:
                     continue
-                block = dense[name][ly * t : (ly + 1) * t, lx * t : (lx + 1) * t]
-                if tile_checksum(block) != int(self._checksums[idx, j]):
+                if tile_checksum(blocks[name][i]) != int(self._checksums[idx, j]):
                     tx, ty = (int(v) for v in self._tiles[idx])
                     raise self._fail(
                         f"tile ({tx}, {ty}), array {name}: chunk missing or corrupt "
                         "(checksum mismatch)"
                     )
-            n = int(np.count_nonzero(dense["counts"][ly * t : (ly + 1) * t, lx * t : (lx + 1) * t]))
-            if n != int(self._tile_cells[idx]):
+            rr, cc = np.nonzero(blocks["counts"][i])
+            if rr.size != int(self._tile_cells[idx]):
                 raise self._fail(
-                    f"tile {tuple(int(v) for v in self._tiles[idx])}: {n} observed cells, the "
-                    f"index says {int(self._tile_cells[idx])}"
+                    f"tile {tuple(int(v) for v in self._tiles[idx])}: {rr.size} observed cells, "
+                    f"the index says {int(self._tile_cells[idx])}"
                 )
-        # cells of tiles the index does not list are stale chunks; they are ignored
-        observed = dense["counts"] > 0
-        observed &= np.repeat(np.repeat(mask, t, axis=0), t, axis=1)
-        rr, cc = np.nonzero(observed)
-        ox = (self._origin[0] + c0) * t
-        oy = (self._origin[1] + r0) * t
-        out = {"ix": (cc + ox).astype(np.int64), "iy": (rr + oy).astype(np.int64)}
-        for name in arrays:
-            out[name] = dense[name][rr, cc]
-        return out
+            out["ix"].append(cc + (int(cx) + self._origin[0]) * t)
+            out["iy"].append(rr + (int(cy) + self._origin[1]) * t)
+            for name in arrays:
+                out[name].append(blocks[name][i][rr, cc])
+        return {n: np.concatenate(v) for n, v in out.items()}
+
+    def _tile_blocks(self, name: str, picked: np.ndarray, rel: np.ndarray) -> list[np.ndarray]:
+        """The ``(T, T)`` or ``(T, T, K)`` block of array ``name`` of every tile ``picked``
+        (array-relative tile coords ``rel``): decoded chunk files where :func:`_chunk_dir`
+        allows, else one zarr read of their bounding rectangle."""
+        t = self.tile_size
+        arr = self._cell_arrays[name]
+        folder = self._chunk_dirs[name]
+        tx0, ty0 = self._origin
+        if folder is not None:
+            from numcodecs.blosc import decompress
+
+            dtype = np.dtype(CELL_ARRAYS[name][0])
+            shape = tuple(arr.chunks)
+            extra = (0,) * (len(shape) - 2)  # the class axis is one chunk
+            out = []
+            for idx, (cx, cy) in zip(picked, rel, strict=True):
+                key = arr.metadata.encode_chunk_key((int(cy), int(cx), *extra))
+                try:
+                    data = (folder / key).read_bytes()
+                except FileNotFoundError:
+                    # an all-zero chunk is not written: zarr reads it as the fill value
+                    out.append(np.zeros(shape, dtype))
+                    continue
+                except OSError as exc:
+                    tx, ty = (int(v) for v in self._tiles[idx])
+                    raise self._fail(
+                        f"array {name}: chunk of tile ({tx}, {ty}) is unreadable ({exc})"
+                    ) from exc
+                try:
+                    block = np.frombuffer(decompress(data), dtype).reshape(shape)
+                except Exception as exc:  # blosc raises several types for a damaged frame
+                    tx, ty = (int(v) for v in self._tiles[idx])
+                    raise self._fail(
+                        f"array {name}: chunk of tile ({tx}, {ty}) cannot be decoded, corrupt "
+                        f"({exc})"
+                    ) from exc
+                out.append(block)
+            return out
+        c0, r0 = int(rel[:, 0].min()), int(rel[:, 1].min())
+        c1, r1 = int(rel[:, 0].max()) + 1, int(rel[:, 1].max()) + 1
+        try:
+            dense = np.asarray(arr[r0 * t : r1 * t, c0 * t : c1 * t])
+        except Exception as exc:
+            raise self._fail(
+                f"array {name}: chunks of tiles tx {c0 + tx0}..{c1 - 1 + tx0}, ty "
+                f"{r0 + ty0}..{r1 - 1 + ty0} cannot be decoded, corrupt ({exc})"
+            ) from exc
+        return [
+            dense[(cy - r0) * t : (cy - r0 + 1) * t, (cx - c0) * t : (cx - c0 + 1) * t]
+            for cx, cy in ((int(a), int(b)) for a, b in rel)
+        ]
 
     def load(self, window: GridWindow | None = None) -> PanopticMap:
         """A :class:`PanopticMap` of the stored tiles ``window`` touches (default: all) with
