@@ -268,10 +268,12 @@ def test_class_layers_equal_the_maps_classes_with_ties(tmp_path):
     rng = np.random.default_rng(7)
     raw = _random_raw(rng)
     pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, 8, _landmarks([1, 2, 3]))
-    store = write_map(pm, tmp_path / "random.zarr", block_tiles=2)
-    # the same store read through zarr (the path for chunks this module does not decode)
-    through_zarr = TileStore(store.path)
+    path = write_map(pm, tmp_path / "random.zarr", block_tiles=2).path
+    # read through zarr (the path for chunks this module does not decode), and with a cache
+    # of a few tiles (hits and evictions): the same layers
+    through_zarr = TileStore(path, cached_tiles=0)
     through_zarr._chunk_dirs = dict.fromkeys(through_zarr._chunk_dirs)
+    stores = (TileStore(path, cached_tiles=0), through_zarr, TileStore(path, cached_tiles=7))
     full = pm.window()
     windows = [full, GridWindow(full.ix0 - 9, full.iy0 - 9, 5, 5, 0.1)]
     for _ in range(12):
@@ -282,11 +284,14 @@ def test_class_layers_equal_the_maps_classes_with_ties(tmp_path):
     for method in ("evidential", "log-odds-softmax", "latest"):
         for w in windows:
             ref = pm.layers(method, w, probabilities=False)
-            for s in (store, through_zarr):
+            for s in stores:
                 classes, instances = s.class_layers(method, w, group_tiles=3)
                 np.testing.assert_array_equal(classes, ref.classes)
                 np.testing.assert_array_equal(instances, ref.instances)
                 assert classes.dtype == np.uint8 and instances.dtype == np.int32
+    assert len(stores[0]._class_cache) == 0 and len(stores[2]._class_cache) == 7
+    with pytest.raises(ValueError, match="cached_tiles"):
+        TileStore(path, cached_tiles=-1)
 
 
 def test_class_layers_refuse_values_a_map_refuses(tmp_path):

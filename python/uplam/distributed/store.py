@@ -25,7 +25,8 @@ block, so a store whose build did not finish is refused on open rather than read
 from __future__ import annotations
 
 import zlib
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from uplam import __version__
+from uplam._validation import as_integer
 from uplam.classes import VOID_ID, ClassTaxonomy
 from uplam.data.landmarks import LandmarkTable
 from uplam.distributed.partial import (
@@ -444,11 +446,20 @@ class TileStore:
     Opening reads the header, the tile index and the landmark table (not the cells);
     :meth:`raw_cells`, :meth:`load` and :meth:`layers` read the tiles a window touches.
     Anything wrong raises :class:`TileStoreError` naming the path and the reason.
+
+    :meth:`class_layers` keeps the class and instance layers of the last ``cached_tiles``
+    tiles it read (5 bytes per cell: 20 KiB per tile of 64 x 64 cells), so that overlapping
+    windows read and check each tile once; 0 keeps none.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, cached_tiles: int = 1024) -> None:
         zarr = _zarr()
         self.path = Path(path)
+        self._cached_tiles = as_integer(cached_tiles, "cached_tiles", minimum=0)
+        # (method, tile index) -> (T, T) classes and instances, least recently used first
+        self._class_cache: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = (
+            OrderedDict()
+        )
         if not self.path.is_dir():
             raise TileStoreError(f"{self.path}: no such tile store")
         try:
@@ -677,87 +688,129 @@ class TileStore:
         checks them."""
         check_method(method)
         w = self._check_window(window)
+        picked = self.tiles_in(w)
+        layers: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for idx in (int(v) for v in picked):
+            hit = self._class_cache.get((method, idx))
+            if hit is not None:
+                self._class_cache.move_to_end((method, idx))
+                layers[idx] = hit
+        missing = np.array([v for v in picked if int(v) not in layers], np.int64)
+        fresh = {}
+        for group, tile_classes, tile_instances in self._class_tiles(method, missing, group_tiles):
+            for i, idx in enumerate(int(v) for v in group):
+                # copies: a kept tile must not hold its whole group's arrays
+                fresh[idx] = (tile_classes[i].copy(), tile_instances[i].copy())
+        layers.update(fresh)
+        for idx, tile_layers in fresh.items():
+            self._class_cache[(method, idx)] = tile_layers
+        while len(self._class_cache) > self._cached_tiles:
+            self._class_cache.popitem(last=False)
         classes = np.full(w.shape, VOID_ID, np.uint8)
         instances = np.zeros(w.shape, np.int32)
-        cells = self._read_cells(w, group_tiles, _CLASS_ARRAYS[method])
-        if cells is None:
-            return classes, instances
-        reason = _invalid_values(cells)
-        if reason is not None:
-            raise self._fail(f"invalid cell values ({reason})")
-        rows, cols = cells["iy"] - w.iy0, cells["ix"] - w.ix0
-        inside = (rows >= 0) & (rows < w.ny) & (cols >= 0) & (cols < w.nx)
-        rows, cols = rows[inside], cols[inside]
-        # the map's class (uplam-core grid::aggregate): the argmax of the integer sums or of
-        # the latest alpha, the first maximum (smallest class id) on ties, as np.argmax; no
-        # PanopticMap is built, which took most of a window's time
-        classes[rows, cols] = np.argmax(cells[_CLASS_SOURCE[method]][inside], axis=1)
-        instances[rows, cols] = cells["instances"][inside]
+        t = self.tile_size
+        for idx, (tile_classes, tile_instances) in layers.items():
+            tx, ty = (int(v) * t for v in self._tiles[idx])
+            # the tile's cells inside the window (tiles are disjoint; unobserved: VOID)
+            x0, x1 = max(tx, w.ix0), min(tx + t, w.ix0 + w.nx)
+            y0, y1 = max(ty, w.iy0), min(ty + t, w.iy0 + w.ny)
+            out = (slice(y0 - w.iy0, y1 - w.iy0), slice(x0 - w.ix0, x1 - w.ix0))
+            tile = (slice(y0 - ty, y1 - ty), slice(x0 - tx, x1 - tx))
+            classes[out] = tile_classes[tile]
+            instances[out] = tile_instances[tile]
         return classes, instances
+
+    def _class_tiles(
+        self, method: str, picked: np.ndarray, group_tiles: int
+    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per group of the tiles ``picked``: their indices and ``(n, T, T)`` class (uint8,
+        ``VOID_ID`` unobserved) and instance (int32) layers."""
+        source = _CLASS_SOURCE[method]
+        for group, rel in self._groups(picked, group_tiles):
+            blocks = self._read_group(group, rel, _CLASS_ARRAYS[method])
+            observed = blocks["counts"] > 0
+            cells = {name: block[observed] for name, block in blocks.items()}
+            reason = _invalid_values(cells)
+            if reason is not None:
+                raise self._fail(f"invalid cell values ({reason})")
+            self._check_ids(cells["instances"])
+            classes = np.full(observed.shape, VOID_ID, np.uint8)
+            # the map's class (uplam-core grid::aggregate): the argmax of the integer sums or
+            # of the latest alpha, the first maximum (smallest class id) on ties, as np.argmax;
+            # no PanopticMap is built, which took most of a window's time
+            classes[observed] = np.argmax(cells[source], axis=-1)
+            instances = np.zeros(observed.shape, np.int32)
+            instances[observed] = cells["instances"]
+            yield group, classes, instances
 
     def _raw_cells(self, window: GridWindow | None, group_tiles: int) -> RawCells:
         """:meth:`raw_cells`."""
-        cells = self._read_cells(window, group_tiles, tuple(CELL_ARRAYS))
-        if cells is None:
+        t = self.tile_size
+        pieces: list[dict[str, np.ndarray]] = []
+        for group, rel in self._groups(self.tiles_in(window), group_tiles):
+            blocks = self._read_group(group, rel, tuple(CELL_ARRAYS))
+            observed = blocks["counts"] > 0
+            tile, rr, cc = np.nonzero(observed)
+            cells = {name: block[observed] for name, block in blocks.items()}
+            cells["ix"] = (rel[tile, 0] + self._origin[0]) * t + cc
+            cells["iy"] = (rel[tile, 1] + self._origin[1]) * t + rr
+            pieces.append(cells)
+        if not pieces:
             return empty_raw(self.num_classes)
-        order = np.lexsort((cells["ix"], cells["iy"]))
-        return RawCells(**{n: np.ascontiguousarray(cells[n][order]) for n in RAW_FIELDS})
+        out = {n: np.concatenate([p[n] for p in pieces]) for n in RAW_FIELDS}
+        self._check_ids(out["instances"])
+        order = np.lexsort((out["ix"], out["iy"]))
+        return RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
 
-    def _read_cells(
-        self, window: GridWindow | None, group_tiles: int, arrays: tuple[str, ...]
-    ) -> dict[str, np.ndarray] | None:
-        """``ix``, ``iy`` and ``arrays`` of the observed cells of every stored tile ``window``
-        touches, in tile order (None: no tile); ``group_tiles`` x ``group_tiles`` tiles per
-        read; landmark ids are checked against the landmark table."""
-        picked = self.tiles_in(window)
+    def _check_ids(self, instances: np.ndarray) -> None:
+        """Refuse landmark ids that the landmark table lacks."""
+        used = np.unique(instances[instances > 0])
+        if used.size and not np.all(np.isin(used, self._landmarks.ids)):
+            raise self._fail("instances hold landmark ids missing from the landmark table")
+
+    def _groups(
+        self, picked: np.ndarray, group_tiles: int
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The tiles ``picked`` in groups of ``group_tiles`` x ``group_tiles`` tiles: their
+        indices and array-relative tile coords (n, 2) (tx, ty)."""
         if picked.size == 0:
-            return None
+            return
         rel = self._tiles[picked] - np.asarray(self._origin)
         groups = rel // group_tiles
         order = np.lexsort((groups[:, 0], groups[:, 1]))
         picked, rel, groups = picked[order], rel[order], groups[order]
         starts = np.flatnonzero(np.r_[True, np.any(np.diff(groups, axis=0) != 0, axis=1)])
         ends = np.r_[starts[1:], picked.size]
-        pieces: list[dict[str, np.ndarray]] = []
         for s, e in zip(starts, ends, strict=True):
-            pieces.append(self._read_group(picked[s:e], rel[s:e], arrays))
-        out = {n: np.concatenate([p[n] for p in pieces]) for n in ("ix", "iy", *arrays)}
-        ids = out["instances"]
-        used = np.unique(ids[ids > 0])
-        if used.size and not np.all(np.isin(used, self._landmarks.ids)):
-            raise self._fail("instances hold landmark ids missing from the landmark table")
-        return out
+            yield picked[s:e], rel[s:e]
 
     def _read_group(
         self, picked: np.ndarray, rel: np.ndarray, arrays: tuple[str, ...]
     ) -> dict[str, np.ndarray]:
-        """Cells of the tiles ``picked`` (their array-relative tile coords ``rel``) from the
-        arrays ``arrays``, tile after tile (each in row-major order); every tile's blocks are
-        checked against their checksums and its cell count."""
-        t = self.tile_size
+        """The blocks of ``arrays`` of the tiles ``picked`` (array-relative tile coords
+        ``rel``), stacked: ``(n, T, T)`` or ``(n, T, T, K)``; every tile's blocks are checked
+        against their checksums and its cell count."""
         blocks = {name: self._tile_blocks(name, picked, rel) for name in arrays}
-        out: dict[str, list[np.ndarray]] = {n: [] for n in ("ix", "iy", *arrays)}
-        for i, (idx, (cx, cy)) in enumerate(zip(picked, rel, strict=True)):
+        for i, idx in enumerate(picked):
             for j, name in enumerate(CELL_ARRAYS):
-                if name not in blocks:
-                    continue
-                if tile_checksum(blocks[name][i]) != int(self._checksums[idx, j]):
+                if name in blocks and tile_checksum(blocks[name][i]) != int(
+                    self._checksums[idx, j]
+                ):
                     tx, ty = (int(v) for v in self._tiles[idx])
                     raise self._fail(
                         f"tile ({tx}, {ty}), array {name}: chunk missing or corrupt "
                         "(checksum mismatch)"
                     )
-            rr, cc = np.nonzero(blocks["counts"][i])
-            if rr.size != int(self._tile_cells[idx]):
-                raise self._fail(
-                    f"tile {tuple(int(v) for v in self._tiles[idx])}: {rr.size} observed cells, "
-                    f"the index says {int(self._tile_cells[idx])}"
-                )
-            out["ix"].append(cc + (int(cx) + self._origin[0]) * t)
-            out["iy"].append(rr + (int(cy) + self._origin[1]) * t)
-            for name in arrays:
-                out[name].append(blocks[name][i][rr, cc])
-        return {n: np.concatenate(v) for n, v in out.items()}
+        stacked = {name: np.stack(b) for name, b in blocks.items()}
+        found = np.count_nonzero(stacked["counts"], axis=(1, 2))
+        wrong = np.flatnonzero(found != self._tile_cells[picked])
+        if wrong.size:
+            idx = int(picked[wrong[0]])
+            raise self._fail(
+                f"tile {tuple(int(v) for v in self._tiles[idx])}: {int(found[wrong[0]])} "
+                f"observed cells, the index says {int(self._tile_cells[idx])}"
+            )
+        return stacked
 
     def _tile_blocks(self, name: str, picked: np.ndarray, rel: np.ndarray) -> list[np.ndarray]:
         """The ``(T, T)`` or ``(T, T, K)`` block of array ``name`` of every tile ``picked``
