@@ -711,6 +711,13 @@ mod tests {
             }
         }
         assert_eq!(loc.invalid, invalid);
+        // the portable build of the block pass (locate() took the widest one this CPU has)
+        if n <= CHUNK {
+            let mut out = vec![0u32; n];
+            let mut runs = Vec::new();
+            let bad = scalar.chunk(Layout::new(k), &input, 0, &mut out, &mut runs);
+            assert_eq!((out, runs, bad), (loc.locals, loc.runs, loc.invalid));
+        }
     }
 
     #[test]
