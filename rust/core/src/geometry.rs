@@ -12,7 +12,7 @@ use crate::error::{CoreError, Result};
 const PARALLEL_MIN_POINTS: usize = 16_384;
 
 fn check_pairs(name: &'static str, len: usize) -> Result<usize> {
-    if len % 2 != 0 {
+    if !len.is_multiple_of(2) {
         return Err(CoreError::shape(
             name,
             "(N, 2) as a flat buffer of even length",

@@ -252,7 +252,7 @@ impl PanopticGrid {
 
     fn check_input(&self, input: &FrameInput<'_>) -> Result<usize> {
         let k = self.params.num_classes;
-        if input.points.len() % 3 != 0 {
+        if !input.points.len().is_multiple_of(3) {
             return Err(CoreError::shape(
                 "points",
                 "(N, 3)",

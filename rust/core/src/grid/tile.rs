@@ -115,7 +115,7 @@ impl Tile {
             return (s, false);
         }
         let slot = self.len;
-        if slot % PAGE_RECORDS == 0 {
+        if slot.is_multiple_of(PAGE_RECORDS) {
             self.pages
                 .push(vec![0u64; PAGE_RECORDS * shape.words()].into_boxed_slice());
         }

@@ -229,7 +229,7 @@ pub struct LocalCells<'a> {
 
 impl LocalCells<'_> {
     fn check(&self) -> Result<usize> {
-        if self.xy.len() % 2 != 0 {
+        if !self.xy.len().is_multiple_of(2) {
             return Err(CoreError::shape(
                 "local_xy",
                 "(M, 2)",
@@ -663,7 +663,7 @@ fn score_particles_with(
     simd: Simd,
 ) -> Result<ParticleScores> {
     opts.check()?;
-    if particles.len() % 3 != 0 {
+    if !particles.len().is_multiple_of(3) {
         return Err(CoreError::shape(
             "particles",
             "(P, 3)",
@@ -787,7 +787,7 @@ struct Placement {
 /// Cells placed per block: the index pass over a block is branch-free (vectorizable), the
 /// lookup pass then reads the global map.
 const BLOCK: usize = 256;
-const _: () = assert!(BLOCK % BANKS == 0);
+const _: () = assert!(BLOCK.is_multiple_of(BANKS));
 
 /// Flat raster index meaning "outside the window".
 const OUTSIDE: u32 = u32::MAX;
@@ -1043,7 +1043,7 @@ impl LabelCode {
 
 /// Bit j of word j / 64: cell j of the block goes through the instance pass.
 type CandidateMask = [u64; BLOCK / 64];
-const _: () = assert!(BLOCK % 64 == 0);
+const _: () = assert!(BLOCK.is_multiple_of(64));
 
 /// Per-lane partial sums of the class pass: `LANES` sums per global class (see
 /// [`class_sums`]), added up once per local class rather than once per block.

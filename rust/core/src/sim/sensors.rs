@@ -251,7 +251,7 @@ pub fn cast_rays(
     dirs: &[f64],
     t_max: &[f64],
 ) -> Result<Vec<HitRecord>> {
-    if origins.len() % 3 != 0 {
+    if !origins.len().is_multiple_of(3) {
         return Err(CoreError::shape(
             "origins",
             "(N, 3)",

@@ -195,7 +195,9 @@ pub fn shade_rgb(view: &RenderView<'_>, shading: &Shading<'_>) -> Result<Vec<u8>
             ));
         }
     }
-    if shading.object_colors.len() % 3 != 0 || shading.landmark_boxes.len() % 7 != 0 {
+    if !shading.object_colors.len().is_multiple_of(3)
+        || !shading.landmark_boxes.len().is_multiple_of(7)
+    {
         return Err(CoreError::invalid(
             "object_colors",
             "object colours need 3 values each, landmark boxes 7",

@@ -200,7 +200,11 @@ fn intersect_box(
         return None;
     }
     let axis = (enter_face / 2) as usize;
-    let sign = if enter_face % 2 == 0 { 1.0 } else { -1.0 };
+    let sign = if enter_face.is_multiple_of(2) {
+        1.0
+    } else {
+        -1.0
+    };
     let normal = match axis {
         0 => Vector3::new(c * sign, s * sign, 0.0),
         1 => Vector3::new(-s * sign, c * sign, 0.0),
