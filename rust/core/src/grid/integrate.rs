@@ -287,11 +287,29 @@ fn locate_chunk<S: RecordShape>(
 ) -> u64 {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F (checked above)
+            return unsafe { locate_chunk_avx512(loc, shape, input, first, out, runs) };
+        }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked above)
             return unsafe { locate_chunk_avx2(loc, shape, input, first, out, runs) };
         }
     }
+    loc.chunk(shape, input, first, out, runs)
+}
+
+/// [`Locator::chunk`] compiled for AVX-512 (8 float64 per instruction).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn locate_chunk_avx512<S: RecordShape>(
+    loc: &Locator,
+    shape: S,
+    input: &FrameInput<'_>,
+    first: usize,
+    out: &mut [u32],
+    runs: &mut Vec<Run>,
+) -> u64 {
     loc.chunk(shape, input, first, out, runs)
 }
 
@@ -711,12 +729,33 @@ mod tests {
             }
         }
         assert_eq!(loc.invalid, invalid);
-        // the portable build of the block pass (locate() took the widest one this CPU has)
+        // every build of the block pass this CPU runs (locate() took the widest one)
         if n <= CHUNK {
-            let mut out = vec![0u32; n];
-            let mut runs = Vec::new();
-            let bad = scalar.chunk(Layout::new(k), &input, 0, &mut out, &mut runs);
-            assert_eq!((out, runs, bad), (loc.locals, loc.runs, loc.invalid));
+            type Build = fn(&Locator, &FrameInput<'_>, &mut [u32], &mut Vec<Run>) -> u64;
+            let mut builds: Vec<(&str, Build)> =
+                vec![("portable", |l, i, o, r| l.chunk(Layout::new(2), i, 0, o, r))];
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2
+                    builds.push(("avx2", |l, i, o, r| unsafe {
+                        locate_chunk_avx2(l, Layout::new(2), i, 0, o, r)
+                    }));
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F
+                    builds.push(("avx512", |l, i, o, r| unsafe {
+                        locate_chunk_avx512(l, Layout::new(2), i, 0, o, r)
+                    }));
+                }
+            }
+            for (name, build) in builds {
+                let mut out = vec![0u32; n];
+                let mut runs = Vec::new();
+                let bad = build(&scalar, &input, &mut out, &mut runs);
+                assert_eq!(out, loc.locals, "{name}");
+                assert_eq!((runs, bad), (loc.runs.clone(), loc.invalid), "{name}");
+            }
         }
     }
 
