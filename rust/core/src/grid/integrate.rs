@@ -426,7 +426,7 @@ impl<'a> TilePoints<'a> {
 
 /// Ask the CPU to start loading every cache line of `rec` (no effect on results).
 #[inline(always)]
-fn prefetch(rec: &[u64]) {
+fn prefetch<T>(rec: &[T]) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
@@ -510,10 +510,21 @@ fn resolve<S: RecordShape>(
     frame: &Frame<'_, '_>,
     stats: &mut IntegrateStats,
 ) {
-    let local = frame.locals[batch.idx[j] as usize] as usize;
+    let i = batch.idx[j] as usize;
+    let local = frame.locals[i] as usize;
     let (slot, new) = tile.slot_or_insert(shape, local);
     stats.new_cells += u64::from(new);
     prefetch(tile.record(shape, slot));
+    // the input rows that `contributions` gathers next: the frame's input has left the
+    // cache since locating read it
+    let k = shape.k();
+    if let (Some(a), Some(q)) = (
+        frame.input.alpha.get(k * i..k * (i + 1)),
+        frame.input.log_odds.get(k * i..k * (i + 1)),
+    ) {
+        prefetch(a);
+        prefetch(q);
+    }
     batch.slots[j] = slot as u32;
 }
 
