@@ -61,6 +61,24 @@ def test_round_trip_is_exact(panoptic_map, store):
     assert store.disk_bytes > 0
 
 
+def test_relative_path_survives_a_change_of_folder(panoptic_map, store, monkeypatch):
+    """A store opened by a relative path reads its own chunks after ``os.chdir``."""
+    monkeypatch.chdir(store.path.parent)
+    opened = TileStore("map.zarr")
+    monkeypatch.chdir(store.path.parent.parent)
+    w = panoptic_map.window()
+    classes, instances = opened.class_layers("evidential", w)
+    want = panoptic_map.layers("evidential", w)
+    np.testing.assert_array_equal(classes, want.classes)
+    np.testing.assert_array_equal(instances, want.instances)
+    assert opened.load().raw_cells().equals(panoptic_map.raw_cells())
+
+
+def test_group_tiles_must_be_positive(store):
+    with pytest.raises(ValueError, match="group_tiles"):
+        store.raw_cells(group_tiles=0)
+
+
 def test_window_queries_match_the_map(panoptic_map, store):
     rng = np.random.default_rng(3)
     full = panoptic_map.window()

@@ -454,7 +454,9 @@ class TileStore:
 
     def __init__(self, path: str | Path, *, cached_tiles: int = 1024) -> None:
         zarr = _zarr()
-        self.path = Path(path)
+        # absolute: the store stays the one opened if the working directory changes (a
+        # relative root read another folder's chunks, reported as corrupt)
+        self.path = Path(path).absolute()
         self._cached_tiles = as_integer(cached_tiles, "cached_tiles", minimum=0)
         # (method, tile index) -> (T, T) classes and instances, least recently used first
         self._class_cache: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = (
@@ -773,6 +775,7 @@ class TileStore:
     ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """The tiles ``picked`` in groups of ``group_tiles`` x ``group_tiles`` tiles: their
         indices and array-relative tile coords (n, 2) (tx, ty)."""
+        group_tiles = as_integer(group_tiles, "group_tiles", minimum=1)
         if picked.size == 0:
             return
         rel = self._tiles[picked] - np.asarray(self._origin)
