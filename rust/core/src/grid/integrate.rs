@@ -118,6 +118,19 @@ struct Locator {
 }
 
 impl Locator {
+    /// The locator of a frame with pose `pose_world_lidar` in a grid of `params`.
+    fn new(params: &GridParams, pose_world_lidar: &nalgebra::IsometryMatrix3<f64>) -> Self {
+        let m = pose_world_lidar.to_homogeneous();
+        Locator {
+            rows: [
+                [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)]],
+                [m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)]],
+            ],
+            res: params.resolution,
+            div: TileDiv::new(params.tile_size),
+        }
+    }
+
     /// (tx, ty, local) of a point, or None for non-finite / out-of-range values.
     #[inline(always)]
     fn cell(&self, p: &[f32], alpha: &[f32], log_odds: &[f32]) -> Option<(i64, i64, u32)> {
@@ -299,45 +312,40 @@ fn locate_chunk<S: RecordShape>(
     loc.chunk(shape, input, first, out, runs)
 }
 
-/// [`Locator::chunk`] compiled for AVX-512 (8 float64 per instruction).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn locate_chunk_avx512<S: RecordShape>(
-    loc: &Locator,
-    shape: S,
-    input: &FrameInput<'_>,
-    first: usize,
-    out: &mut [u32],
-    runs: &mut Vec<Run>,
-) -> u64 {
-    loc.chunk(shape, input, first, out, runs)
+/// [`Locator::chunk`] compiled with a target feature (the body is the same; the compiler
+/// vectorizes the block pass for the wider unit).
+macro_rules! locate_chunk_with_feature {
+    ($name:ident, $feature:literal, $doc:literal) => {
+        #[doc = $doc]
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        unsafe fn $name<S: RecordShape>(
+            loc: &Locator,
+            shape: S,
+            input: &FrameInput<'_>,
+            first: usize,
+            out: &mut [u32],
+            runs: &mut Vec<Run>,
+        ) -> u64 {
+            loc.chunk(shape, input, first, out, runs)
+        }
+    };
 }
 
-/// [`Locator::chunk`] compiled for AVX2 (4 float64 per instruction instead of 2).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn locate_chunk_avx2<S: RecordShape>(
-    loc: &Locator,
-    shape: S,
-    input: &FrameInput<'_>,
-    first: usize,
-    out: &mut [u32],
-    runs: &mut Vec<Run>,
-) -> u64 {
-    loc.chunk(shape, input, first, out, runs)
-}
+locate_chunk_with_feature!(
+    locate_chunk_avx512,
+    "avx512f",
+    "[`Locator::chunk`] for AVX-512 (8 float64 per instruction)."
+);
+locate_chunk_with_feature!(
+    locate_chunk_avx2,
+    "avx2",
+    "[`Locator::chunk`] for AVX2 (4 float64 per instruction instead of 2)."
+);
 
 /// Step 1: the cells and runs of a frame's `n` points (`n < 2^32 - 1`, checked by the grid).
 pub(super) fn locate(params: &GridParams, input: &FrameInput<'_>, n: usize) -> Located {
-    let m = input.pose_world_lidar.to_homogeneous();
-    let loc = Locator {
-        rows: [
-            [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)]],
-            [m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)]],
-        ],
-        res: params.resolution,
-        div: TileDiv::new(params.tile_size),
-    };
+    let loc = Locator::new(params, &input.pose_world_lidar);
     let layout = Layout::new(params.num_classes);
     let mut locals = vec![INVALID; n];
     if n <= CHUNK {
@@ -710,15 +718,7 @@ mod tests {
             timestamp: 0.0,
         };
         let loc = locate(&params, &input, n);
-        let m = input.pose_world_lidar.to_homogeneous();
-        let scalar = Locator {
-            rows: [
-                [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)]],
-                [m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)]],
-            ],
-            res: params.resolution,
-            div: TileDiv::new(params.tile_size),
-        };
+        let scalar = Locator::new(&params, &input.pose_world_lidar);
         let mut tiles = vec![None; n];
         for r in &loc.runs {
             for i in r.start..r.start + r.len {
