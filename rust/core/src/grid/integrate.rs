@@ -371,17 +371,15 @@ pub(super) fn locate(params: &GridParams, input: &FrameInput<'_>, n: usize) -> L
     let mut invalid = 0;
     for (part, bad) in parts {
         invalid += bad;
-        for r in part {
-            // a run cut by a chunk boundary continues
-            match runs.last_mut() {
-                Some(last)
-                    if last.tx == r.tx && last.ty == r.ty && last.start + last.len == r.start =>
-                {
-                    last.len += r.len
-                }
-                _ => runs.push(r),
+        let mut rest = &part[..];
+        // a run cut by a chunk boundary continues (runs within a part never do)
+        if let (Some(last), Some(r)) = (runs.last_mut(), part.first()) {
+            if last.tx == r.tx && last.ty == r.ty && last.start + last.len == r.start {
+                last.len += r.len;
+                rest = &part[1..];
             }
         }
+        runs.extend_from_slice(rest);
     }
     Located {
         locals,

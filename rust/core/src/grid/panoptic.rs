@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::aggregate::{cell_output, Aggregator};
 use super::hash::FxHashMap;
-use super::integrate::{integrate_tile, locate, Frame, TileScratch, INVALID};
+use super::integrate::{integrate_tile, locate, Frame, Run, TileScratch, INVALID};
 use super::quantize::{
     quantize_evidence, quantize_log_odds, ALPHA_MAX, LOG_ODDS_MAX, MAX_CELL_COUNT,
 };
@@ -318,29 +318,7 @@ impl PanopticGrid {
         let invalid = located.invalid;
 
         // (2) runs grouped by tile (a counting sort, stable: input order within a tile)
-        let mut group_of = Vec::with_capacity(located.runs.len());
-        let mut group_tiles: Vec<(i64, i64)> = Vec::new();
-        let mut group_lookup: FxHashMap<(i64, i64), u32> = FxHashMap::default();
-        let mut group_sizes: Vec<u32> = Vec::new();
-        let mut last: Option<((i64, i64), u32)> = None;
-        for run in &located.runs {
-            let tk = (run.tx, run.ty);
-            let g = match last {
-                Some((lk, lg)) if lk == tk => lg,
-                _ => {
-                    let next = group_tiles.len() as u32;
-                    let g = *group_lookup.entry(tk).or_insert(next);
-                    if g == next {
-                        group_tiles.push(tk);
-                        group_sizes.push(0);
-                    }
-                    last = Some((tk, g));
-                    g
-                }
-            };
-            group_of.push(g);
-            group_sizes[g as usize] += 1;
-        }
+        let (group_of, group_tiles, group_sizes) = group_runs(&located.runs);
         if group_tiles.is_empty() {
             return Ok(IntegrateStats {
                 invalid,
@@ -940,4 +918,84 @@ fn merge_tile(
     for &(local, id) in src.instances() {
         dst.add_instance(local as usize, remap_id(remap, id));
     }
+}
+
+/// Runs grouped by tile: the group of every run (groups numbered in order of first
+/// appearance), each group's tile and its number of runs.
+type RunGroups = (Vec<u32>, Vec<(i64, i64)>, Vec<u32>);
+
+/// [`RunGroups`] of a frame's runs. A frame's tiles lie in a small box around the vehicle,
+/// so a table over that box replaces the hash lookups (one per run: unordered points make
+/// about one run per point) unless the box is large next to the number of runs.
+pub(super) fn group_runs(runs: &[Run]) -> RunGroups {
+    let (mut x0, mut x1, mut y0, mut y1) = (i64::MAX, i64::MIN, i64::MAX, i64::MIN);
+    for r in runs {
+        x0 = x0.min(r.tx);
+        x1 = x1.max(r.tx);
+        y0 = y0.min(r.ty);
+        y1 = y1.max(r.ty);
+    }
+    let width = i128::from(x1) - i128::from(x0) + 1;
+    let boxed = width * (i128::from(y1) - i128::from(y0) + 1);
+    let table_limit = (4 * runs.len()).max(1 << 12) as i128;
+    if !runs.is_empty() && boxed <= table_limit {
+        group_runs_in_box(runs, (x0, y0), width as usize, boxed as usize)
+    } else {
+        group_runs_hashed(runs)
+    }
+}
+
+/// [`group_runs`] with a table over the box of `cells` tiles, `width` wide, from `origin`
+/// (every run's tile must lie in it).
+pub(super) fn group_runs_in_box(
+    runs: &[Run],
+    origin: (i64, i64),
+    width: usize,
+    cells: usize,
+) -> RunGroups {
+    let mut group_of = Vec::with_capacity(runs.len());
+    let mut group_tiles: Vec<(i64, i64)> = Vec::new();
+    let mut group_sizes: Vec<u32> = Vec::new();
+    let mut table = vec![u32::MAX; cells];
+    for r in runs {
+        // inside the box: 0 <= r.tx - x0 < width and 0 <= r.ty - y0
+        let cell = (r.ty - origin.1) as usize * width + (r.tx - origin.0) as usize;
+        let slot = &mut table[cell];
+        if *slot == u32::MAX {
+            *slot = group_tiles.len() as u32;
+            group_tiles.push((r.tx, r.ty));
+            group_sizes.push(0);
+        }
+        group_of.push(*slot);
+        group_sizes[*slot as usize] += 1;
+    }
+    (group_of, group_tiles, group_sizes)
+}
+
+/// [`group_runs`] with a hash map of the tiles (any spread).
+pub(super) fn group_runs_hashed(runs: &[Run]) -> RunGroups {
+    let mut group_of = Vec::with_capacity(runs.len());
+    let mut group_tiles: Vec<(i64, i64)> = Vec::new();
+    let mut group_sizes: Vec<u32> = Vec::new();
+    let mut group_lookup: FxHashMap<(i64, i64), u32> = FxHashMap::default();
+    let mut last: Option<((i64, i64), u32)> = None;
+    for run in runs {
+        let tk = (run.tx, run.ty);
+        let g = match last {
+            Some((lk, lg)) if lk == tk => lg,
+            _ => {
+                let next = group_tiles.len() as u32;
+                let g = *group_lookup.entry(tk).or_insert(next);
+                if g == next {
+                    group_tiles.push(tk);
+                    group_sizes.push(0);
+                }
+                last = Some((tk, g));
+                g
+            }
+        };
+        group_of.push(g);
+        group_sizes[g as usize] += 1;
+    }
+    (group_of, group_tiles, group_sizes)
 }

@@ -650,3 +650,32 @@ fn remap_instances_renames_only_the_listed_ids() {
     assert!(g.remap_instances(&[(3, 0)]).is_err());
     assert_eq!(g.raw().instances, vec![3, 3, 1, 0]);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// The table over the frame's box groups runs as the hash map does (same groups in the
+    /// same order), and `group_runs` gives that for any spread of tiles.
+    #[test]
+    fn run_groups_of_table_and_hash_agree(
+        tiles in proptest::collection::vec((-4i64..5, -3i64..3), 0..400),
+        far in proptest::option::of((i64::MIN / 2..i64::MAX / 2, -10i64..10)),
+    ) {
+        use super::integrate::Run;
+        use super::panoptic::{group_runs, group_runs_hashed, group_runs_in_box};
+        let mut runs: Vec<Run> = tiles
+            .iter()
+            .enumerate()
+            .map(|(i, &(tx, ty))| Run { tx, ty, start: i as u32, len: 1 })
+            .collect();
+        if !runs.is_empty() {
+            let boxed = group_runs_in_box(&runs, (-4, -3), 9, 9 * 6);
+            prop_assert_eq!(&boxed, &group_runs_hashed(&runs));
+            prop_assert_eq!(&group_runs(&runs), &boxed);
+        }
+        if let Some((tx, ty)) = far {
+            runs.push(Run { tx, ty, start: runs.len() as u32, len: 1 });
+            prop_assert_eq!(group_runs(&runs), group_runs_hashed(&runs));
+        }
+    }
+}
