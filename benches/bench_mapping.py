@@ -13,7 +13,12 @@ the latest measurement by (timestamp, S) (latest).
   the drive's bounding box (no hashing, no sparsity: an advantage for NumPy), updated either
   with ``np.add.at`` or with ``np.bincount`` over the frame's window; the faster one counts.
 
-Usage: python benches/bench_mapping.py [--frames F] [--points N] [--repeats R] [--json]
+With ``--order shuffled`` every scan's points come in a random order (a solid-state LiDAR, a
+merged or voxel-filtered cloud): the grid then sees about one run of consecutive points per
+point instead of a few thousand runs per frame.
+
+Usage: python benches/bench_mapping.py [--frames F] [--points N] [--repeats R]
+       [--order scan|shuffled] [--json]
 Prints one line per measurement; with --json the last line is one JSON object with
 points_per_s_rust, points_per_s_numpy, ratio and bytes_per_cell.
 """
@@ -23,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 
@@ -59,6 +65,21 @@ def make_scan(rng: np.random.Generator, n: int) -> AugmentedPoints:
         source_index=np.arange(m, dtype=np.int64),
         cameras=("front",),
         counts=AssociationCounts(total=m, associated=m),
+    )
+
+
+def shuffled(aug: AugmentedPoints, rng: np.random.Generator) -> AugmentedPoints:
+    """The same points in a random order."""
+    p = rng.permutation(aug.num_points)
+    return replace(
+        aug,
+        points=aug.points[p],
+        alpha=aug.alpha[p],
+        uncertainty=aug.uncertainty[p],
+        instance=aug.instance[p],
+        log_odds=aug.log_odds[p],
+        camera=aug.camera[p],
+        source_index=aug.source_index[p],
     )
 
 
@@ -130,11 +151,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--points", type=int, default=130_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--order", choices=("scan", "shuffled"), default="scan")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
     pool = [make_scan(rng, args.points) for _ in range(4)]
+    if args.order == "shuffled":
+        pool = [shuffled(aug, rng) for aug in pool]
     frames = [(pool[i % len(pool)], path_pose(i), 0.1 * i) for i in range(args.frames)]
     n_points = sum(a.num_points for a, _, _ in frames)
     cfg = UplamConfig()
@@ -192,7 +216,10 @@ def main() -> None:
     pps_rust = n_points / t_rust
     pps_numpy = n_points / t_numpy[best_variant]
     threads = os.environ.get("RAYON_NUM_THREADS") or str(os.cpu_count())
-    print(f"frames {args.frames} x {args.points} points, {threads} threads, load {os.getloadavg()}")
+    print(
+        f"frames {args.frames} x {args.points} points in {args.order} order, {threads} threads, "
+        f"load {os.getloadavg()}"
+    )
     print(f"rust  MapBuilder.integrate_points  {pps_rust / 1e6:8.2f} M points/s")
     print(f"rust  grid kernel only             {n_points / t_kernel / 1e6:8.2f} M points/s")
     for variant, t in t_numpy.items():
@@ -216,6 +243,7 @@ def main() -> None:
                     "numpy_variant": best_variant,
                     "frames": args.frames,
                     "points_per_frame": args.points,
+                    "order": args.order,
                     "threads": int(threads),
                     "observed_cells": m.num_cells,
                     "counts_match_numpy": bool(same),
