@@ -2,15 +2,19 @@
 //!
 //! [`super::PanopticGrid::integrate`] runs three steps:
 //!
-//! 1. [`locate`], in parallel over chunks of the input: each point's tile and cell, or
-//!    "invalid". Consecutive valid points in one tile form a [`Run`]; a LiDAR scan delivers
-//!    points ring by ring, so a frame has a few thousand runs for 130,000 points.
-//! 2. Grouping (in the grid): runs, not points, are grouped by tile, one hash lookup per run.
+//! 1. [`locate`], in parallel over chunks of the input, in blocks of [`LOCATE_BLOCK`] points:
+//!    a vectorized pass (AVX2 / AVX-512 builds chosen at run time) computes each point's
+//!    validity and cell, a scalar pass its tile, local cell or "invalid", and the runs:
+//!    consecutive valid points in one tile form a [`Run`]. A LiDAR scan delivers points ring
+//!    by ring, so a frame has a few thousand runs for 130,000 points (unordered points: about
+//!    one per point).
+//! 2. Grouping (in the grid): runs, not points, are grouped by tile, through a table over the
+//!    frame's box of tiles (a hash map when that box is large).
 //! 3. [`integrate_tile`], in parallel over tiles (each tile owned by one task, no locks): the
 //!    tile's points in input order, in batches of [`BATCH`]. While one batch updates its
-//!    records, the next batch's records are found (or created) and prefetched and its
-//!    contributions (evidence and log-odds quanta) computed in vectorized loops, so the
-//!    cache misses of the records overlap with work.
+//!    records, the next batch's records and input rows are found (records created) and
+//!    prefetched and its contributions (evidence and log-odds quanta) computed in vectorized
+//!    loops, so the cache misses overlap with work.
 //!
 //! Input arrays are read in runs of consecutive points (no gather by a permutation), and
 //! every point updates its record once; the order of updates within a cell is the input
