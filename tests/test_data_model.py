@@ -90,6 +90,33 @@ def test_perception_from_logits(logits):
     assert per.perception_vectors().shape == (3, 4, 6)
 
 
+@settings(max_examples=30, deadline=None)
+@given(
+    arrays(
+        np.float32, (5, 6, 3), elements=st.floats(width=32, allow_nan=False, allow_infinity=False)
+    ),
+    st.integers(0, 2**32 - 1),
+)
+def test_alpha_of_logits_is_computed_when_read_and_equals_the_eager_one(logits, seed):
+    """from_logits keeps the logits; alpha (whole image or some pixels) is softplus(o) + 1
+    in float64 as float32, bit for bit, before and after the image's alpha was computed."""
+    per = PerceptionImage.from_logits(logits)
+    assert per._alpha is None
+    assert (per.height, per.width, per.num_classes) == (5, 6, 3)
+    rng = np.random.default_rng(seed)
+    rows, cols = rng.integers(0, 5, 40), rng.integers(0, 6, 40)
+    eager = (np.logaddexp(0, logits.astype(np.float64)) + 1.0).astype(np.float32)
+    np.testing.assert_array_equal(per.alpha_at(rows, cols), eager[rows, cols])
+    assert per._alpha is None
+    np.testing.assert_array_equal(per.alpha, eager)
+    assert not per.alpha.flags.writeable and per.alpha is per.alpha
+    np.testing.assert_array_equal(per.alpha_at(rows, cols), eager[rows, cols])
+    stored = PerceptionImage(
+        alpha=eager, instance=np.zeros((5, 6), np.int32), valid=np.ones((5, 6), bool), logits=logits
+    )
+    np.testing.assert_array_equal(stored.alpha_at(rows, cols), eager[rows, cols])
+
+
 def test_softmax_log_odds_are_exact_where_float_softmax_saturates():
     from uplam.data.perception_image import softmax_log_odds
 

@@ -41,6 +41,36 @@ def test_parity_with_reference(seed):
     np.testing.assert_allclose(vec[:, 7], aug.uncertainty)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_logits_images_associate_without_converting_the_image(seed):
+    """Images made from logits give the same augmented points as images holding alpha, and
+    association computes alpha at the projected pixels only."""
+    rng = np.random.default_rng(seed)
+    calib, per = rig(rng)
+    lazy = {
+        n: PerceptionImage.from_logits(p.logits, p.instance, valid=p.valid) for n, p in per.items()
+    }
+    eager = {
+        n: PerceptionImage(alpha=p.alpha, instance=p.instance, valid=p.valid, logits=p.logits)
+        for n, p in per.items()
+    }
+    pts = random_points(rng, 600)
+    a = associate(pts, lazy, calib, max_range_m=35.0)
+    b = associate(pts, eager, calib, max_range_m=35.0)
+    assert all(p._alpha is None for p in lazy.values())
+    for name in (
+        "points",
+        "alpha",
+        "uncertainty",
+        "instance",
+        "log_odds",
+        "camera",
+        "source_index",
+    ):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.counts == b.counts
+
+
 def test_lowest_uncertainty_wins_and_void_never_competes():
     calib = Calibration({"a": camera("a"), "b": camera("b")})
     cam = calib.cameras["a"]

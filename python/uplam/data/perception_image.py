@@ -6,7 +6,7 @@ u = K / S in (0, 1] (epistemic uncertainty; stored as u, never 1 - u).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,6 +26,11 @@ def inverse_softplus(y: np.ndarray) -> np.ndarray:
     return y + np.log(-np.expm1(-y))
 
 
+def _alpha_of_logits(logits: np.ndarray) -> np.ndarray:
+    """alpha = softplus(o) + 1 in float64, as float32 (SPEC 1), elementwise."""
+    return (softplus(logits.astype(np.float64)) + 1.0).astype(np.float32)
+
+
 def softmax_log_odds(logits: np.ndarray) -> np.ndarray:
     """``log(q^k / (1 - q^k))`` of ``q = softmax(o)`` over the last axis, float64, computed as
     ``o_k - logsumexp_{j != k} o_j``: exact where q itself would round to 0 or 1 (a float32 q
@@ -43,7 +48,7 @@ def softmax_log_odds(logits: np.ndarray) -> np.ndarray:
     return out
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class PerceptionImage:
     """Evidential panoptic perception of one image.
 
@@ -53,34 +58,46 @@ class PerceptionImage:
     logits: optional (H, W, K) float32 raw logits o; kept when known because recovering
         them from float32 alpha loses precision for very negative logits. The log-odds
         baseline uses them when present.
+
+    An image made by :meth:`from_logits` computes ``alpha`` from the logits when it is
+    first read; :meth:`alpha_at` gives alpha at some pixels without converting the image
+    (association reads a few percent of a camera's pixels).
     """
 
-    alpha: np.ndarray
     instance: np.ndarray
     valid: np.ndarray
-    logits: np.ndarray | None = None
+    logits: np.ndarray | None
+    _alpha: np.ndarray | None = field(repr=False)
 
-    def __post_init__(self) -> None:
-        alpha = as_array(
-            self.alpha, "alpha", (None, None, None), np.float32, shape_text="(H, W, K)"
-        )
-        h, w, k = alpha.shape
+    def __init__(
+        self,
+        alpha: np.ndarray,
+        instance: np.ndarray,
+        valid: np.ndarray,
+        logits: np.ndarray | None = None,
+    ) -> None:
+        arr = as_array(alpha, "alpha", (None, None, None), np.float32, shape_text="(H, W, K)")
+        h, w, k = arr.shape
         if k < 1:
             raise ValueError("alpha: expected shape (H, W, K) with K >= 1, got K = 0")
-        if not np.all(np.isfinite(alpha)) or (alpha.size and float(alpha.min()) < 1.0):
+        if not np.all(np.isfinite(arr)) or (arr.size and float(arr.min()) < 1.0):
             raise ValueError("alpha: Dirichlet parameters must be finite and >= 1")
-        inst = as_array(self.instance, "instance", (h, w), np.int32, shape_text=f"({h}, {w})")
+        self._set_pixels(instance, valid, h, w)
+        object.__setattr__(self, "_alpha", readonly(arr))
+        if logits is not None:
+            raw = as_array(logits, "logits", (h, w, k), np.float32, shape_text=f"({h}, {w}, {k})")
+            object.__setattr__(self, "logits", readonly(raw))
+        else:
+            object.__setattr__(self, "logits", None)
+
+    def _set_pixels(self, instance: np.ndarray, valid: np.ndarray, h: int, w: int) -> None:
+        """Check and keep the (H, W) instance ids and validity mask."""
+        inst = as_array(instance, "instance", (h, w), np.int32, shape_text=f"({h}, {w})")
         if inst.size and int(inst.min()) < 0:
             raise ValueError("instance: ids must be >= 0 (0 = no instance)")
-        valid = as_array(self.valid, "valid", (h, w), np.bool_, shape_text=f"({h}, {w})")
-        object.__setattr__(self, "alpha", readonly(alpha))
+        mask = as_array(valid, "valid", (h, w), np.bool_, shape_text=f"({h}, {w})")
         object.__setattr__(self, "instance", readonly(inst))
-        object.__setattr__(self, "valid", readonly(valid))
-        if self.logits is not None:
-            logits = as_array(
-                self.logits, "logits", (h, w, k), np.float32, shape_text=f"({h}, {w}, {k})"
-            )
-            object.__setattr__(self, "logits", readonly(logits))
+        object.__setattr__(self, "valid", readonly(mask))
 
     # construction -------------------------------------------------------------------------
     @classmethod
@@ -113,9 +130,16 @@ class PerceptionImage:
                 )
             mask = mask & (np.argmax(raw, axis=2) != raw.shape[2] - 1)
             raw = raw[:, :, :-1]
-        alpha = (softplus(raw.astype(np.float64)) + 1.0).astype(np.float32)
+        if raw.shape[2] < 1:
+            raise ValueError("alpha: expected shape (H, W, K) with K >= 1, got K = 0")
         inst = np.zeros((h, w), np.int32) if instance is None else instance
-        return cls(alpha=alpha, instance=inst, valid=mask, logits=np.ascontiguousarray(raw))
+        # alpha = softplus(o) + 1 of finite float32 logits is finite and >= 1: nothing to
+        # check, and it is computed when read
+        out = cls.__new__(cls)
+        out._set_pixels(inst, mask, h, w)
+        object.__setattr__(out, "logits", readonly(np.ascontiguousarray(raw)))
+        object.__setattr__(out, "_alpha", None)
+        return out
 
     @classmethod
     def from_evidence(
@@ -135,16 +159,37 @@ class PerceptionImage:
 
     # derived quantities -------------------------------------------------------------------
     @property
+    def alpha(self) -> np.ndarray:
+        """(H, W, K) float32 Dirichlet parameters, read-only."""
+        if self._alpha is None:
+            # computed once; two threads may both compute it, with the same values
+            object.__setattr__(self, "_alpha", readonly(_alpha_of_logits(self._logits())))
+        return self._alpha  # type: ignore[return-value]
+
+    def alpha_at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """alpha at the pixels ``rows, cols``, (M, K) float32: ``alpha[rows, cols]``, from the
+        logits of those pixels only when the image's alpha has not been computed."""
+        if self._alpha is not None:
+            return self._alpha[rows, cols]
+        return _alpha_of_logits(self._logits()[rows, cols])
+
+    def _logits(self) -> np.ndarray:
+        if self.logits is None:  # an image holds alpha or logits (or both)
+            raise RuntimeError("PerceptionImage without alpha or logits")
+        return self.logits
+
+    @property
     def height(self) -> int:
-        return int(self.alpha.shape[0])
+        return int(self.valid.shape[0])
 
     @property
     def width(self) -> int:
-        return int(self.alpha.shape[1])
+        return int(self.valid.shape[1])
 
     @property
     def num_classes(self) -> int:
-        return int(self.alpha.shape[2])
+        source = self._alpha if self._alpha is not None else self._logits()
+        return int(source.shape[2])
 
     @property
     def strength(self) -> np.ndarray:

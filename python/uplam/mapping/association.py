@@ -241,7 +241,7 @@ def associate(
         rows = np.floor(uv[idx, 1]).astype(np.int64)
         valid = per.valid[rows, cols]
         idx, rows, cols = idx[valid], rows[valid], cols[valid]
-        strength = per.alpha[rows, cols].sum(axis=1, dtype=np.float32)
+        strength = per.alpha_at(rows, cols).sum(axis=1, dtype=np.float32)
         u = (np.float32(per.num_classes) / strength).astype(np.float32)
         better = u < best_u[idx]
         idx, rows, cols, u = idx[better], rows[better], cols[better], u[better]
@@ -271,7 +271,7 @@ def associate(
             continue
         per = perception[name]
         rows, cols = best_row[sel[mine]], best_col[sel[mine]]
-        alpha[mine] = per.alpha[rows, cols]
+        alpha[mine] = per.alpha_at(rows, cols)
         log_odds[mine] = pixel_log_odds(per, rows, cols)
         instance[mine] = per.instance[rows, cols]
     source = cand[sel]
