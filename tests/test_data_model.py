@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -115,6 +117,20 @@ def test_alpha_of_logits_is_computed_when_read_and_equals_the_eager_one(logits, 
         alpha=eager, instance=np.zeros((5, 6), np.int32), valid=np.ones((5, 6), bool), logits=logits
     )
     np.testing.assert_array_equal(stored.alpha_at(rows, cols), eager[rows, cols])
+
+
+def test_logits_image_is_independent_of_the_callers_buffer_and_a_dataclass():
+    logits = np.zeros((2, 3, 2), np.float32)
+    per = PerceptionImage.from_logits(logits)
+    logits[:] = np.nan  # the caller reuses its buffer before alpha is read
+    np.testing.assert_array_equal(per.alpha, np.full((2, 3, 2), np.float32(1.0 + np.log(2.0))))
+    assert [f.name for f in dataclasses.fields(per)] == ["alpha", "instance", "valid", "logits"]
+    ids = np.ones((2, 3), np.int32)
+    moved = dataclasses.replace(per, instance=ids)
+    np.testing.assert_array_equal(moved.instance, ids)
+    np.testing.assert_array_equal(moved.alpha, per.alpha)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        per.valid = per.valid  # type: ignore[misc]
 
 
 def test_softmax_log_odds_are_exact_where_float_softmax_saturates():

@@ -6,7 +6,8 @@ u = K / S in (0, 1] (epistemic uncertainty; stored as u, never 1 - u).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -64,10 +65,15 @@ class PerceptionImage:
     (association reads a few percent of a camera's pixels).
     """
 
+    # The fields, as `dataclasses.fields`, `replace` and `repr` see them; `alpha` is the
+    # property below (its value lives in `_alpha`, None until an image made from logits
+    # computes it).
+    alpha: np.ndarray
     instance: np.ndarray
     valid: np.ndarray
-    logits: np.ndarray | None
-    _alpha: np.ndarray | None = field(repr=False)
+    logits: np.ndarray | None = None
+    # per instance (set with object.__setattr__); a ClassVar to stay out of the fields
+    _alpha: ClassVar[np.ndarray | None] = None
 
     def __init__(
         self,
@@ -135,9 +141,13 @@ class PerceptionImage:
         inst = np.zeros((h, w), np.int32) if instance is None else instance
         # alpha = softplus(o) + 1 of finite float32 logits is finite and >= 1: nothing to
         # check, and it is computed when read
+        kept = np.ascontiguousarray(raw)
+        if np.may_share_memory(kept, logits):
+            # alpha is computed later from these values: the caller's buffer must not reach it
+            kept = kept.copy()
         out = cls.__new__(cls)
         out._set_pixels(inst, mask, h, w)
-        object.__setattr__(out, "logits", readonly(np.ascontiguousarray(raw)))
+        object.__setattr__(out, "logits", readonly(kept))
         object.__setattr__(out, "_alpha", None)
         return out
 
@@ -158,13 +168,15 @@ class PerceptionImage:
         return cls(alpha=a, instance=inst, valid=mask)
 
     # derived quantities -------------------------------------------------------------------
-    @property
+    @property  # type: ignore[no-redef]  # the `alpha` field is this property
     def alpha(self) -> np.ndarray:
         """(H, W, K) float32 Dirichlet parameters, read-only."""
-        if self._alpha is None:
+        stored = self._alpha
+        if stored is None:
             # computed once; two threads may both compute it, with the same values
-            object.__setattr__(self, "_alpha", readonly(_alpha_of_logits(self._logits())))
-        return self._alpha  # type: ignore[return-value]
+            stored = readonly(_alpha_of_logits(self._logits()))
+            object.__setattr__(self, "_alpha", stored)
+        return stored
 
     def alpha_at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """alpha at the pixels ``rows, cols``, (M, K) float32: ``alpha[rows, cols]``, from the
