@@ -133,6 +133,27 @@ def test_logits_image_is_independent_of_the_callers_buffer_and_a_dataclass():
         per.valid = per.valid  # type: ignore[misc]
 
 
+@pytest.mark.parametrize(
+    ("logits", "kwargs", "match"),
+    [
+        (np.array([[["a", "b"]]]), {}, "logits: expected numbers"),
+        (np.zeros((2, 2), np.float32), {}, r"logits: expected shape \(H, W, K\)"),
+        (np.full((1, 1, 2), 1e300), {}, "logits: finite values beyond the float32 range"),
+        (np.full((1, 1, 2), np.nan), {}, "logits: contains NaN or inf"),
+        (
+            np.zeros((2, 3, 3), np.float32),
+            {"void_channel": True, "valid": np.ones((1, 3), bool)},
+            r"valid: expected shape \(2, 3\)",
+        ),
+        (np.zeros((2, 3, 3), np.float32), {"valid": np.full((2, 3), 2)}, "valid: expected bool"),
+        (np.zeros((2, 3, 3), np.float32), {"valid": np.full((2, 3), np.nan)}, "valid: expected"),
+    ],
+)
+def test_from_logits_names_what_is_wrong(logits, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        PerceptionImage.from_logits(logits, **kwargs)
+
+
 def test_softmax_log_odds_are_exact_where_float_softmax_saturates():
     from uplam.data.perception_image import softmax_log_odds
 

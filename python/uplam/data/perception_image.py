@@ -121,14 +121,16 @@ class PerceptionImage:
         channel is void: pixels whose argmax is void become invalid, and alpha comes from the
         K class channels only. instance: (H, W) int ids or None (all 0).
         """
-        raw = np.asarray(logits)
-        if raw.ndim != 3:
-            raise ValueError(f"logits: expected shape (H, W, K), got {raw.shape}")
-        raw = raw.astype(np.float32, copy=False)
+        raw = as_array(logits, "logits", (None, None, None), np.float32, shape_text="(H, W, K)")
         if not np.all(np.isfinite(raw)):
             raise ValueError("logits: contains NaN or inf")
         h, w, _ = raw.shape
-        mask = np.ones((h, w), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        # checked before the void channel's argmax is combined with it (a (1, W) mask broadcast)
+        mask = (
+            np.ones((h, w), dtype=bool)
+            if valid is None
+            else as_array(valid, "valid", (h, w), np.bool_, shape_text=f"({h}, {w})")
+        )
         if void_channel:
             if raw.shape[2] < 2:
                 raise ValueError(
