@@ -11,13 +11,29 @@ pub fn round_to_i64(x: f64) -> i64 {
     (x + 0.5f64.copysign(x)) as i64
 }
 
+/// 1.5 * 2^52: added to an integer-valued float64 of magnitude below 2^51 it puts the integer
+/// in the low mantissa bits; added to any such float it rounds to the nearest integer (every
+/// float64 of that binade is an integer).
+const MAGIC: f64 = 6_755_399_441_055_744.0;
+
+/// `|x| < 2^51`: the range of [`trunc_to_i64_small`] and [`floor_to_i64_small`].
+pub const SMALL_FLOOR_LIMIT: f64 = 2_251_799_813_685_248.0;
+
 /// `x` truncated toward zero as an integer (`x as i64`) for finite `|x| < 2^51`, written
-/// with operations that vectorize: `trunc`, then adding `1.5 * 2^52` puts the integer in the
-/// low mantissa bits (exact, as every integer of that binade is a float64).
+/// with operations that vectorize: `trunc`, then adding [`MAGIC`] (exact).
 #[inline(always)]
 pub fn trunc_to_i64_small(x: f64) -> i64 {
-    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
     ((x.trunc() + MAGIC).to_bits() as i64).wrapping_sub(MAGIC.to_bits() as i64)
+}
+
+/// `floor(x)` as an integer for `|x| < 2^51` (any bits otherwise), with float adds only, so
+/// it vectorizes without SSE4.1: [`MAGIC`] rounds `x` to the nearest integer, which is then
+/// corrected down.
+#[inline(always)]
+pub fn floor_to_i64_small(x: f64) -> i64 {
+    let nearest = (x + MAGIC) - MAGIC;
+    let floor = nearest - if nearest > x { 1.0 } else { 0.0 };
+    ((floor + MAGIC).to_bits() as i64).wrapping_sub(MAGIC.to_bits() as i64)
 }
 
 /// `floor(x)` as an integer for finite |x| < 2^62, else None.

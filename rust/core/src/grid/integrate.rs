@@ -21,7 +21,7 @@
 //! order, as the fixed-point sums and the total order of "latest" make the result
 //! independent of it anyway.
 
-use super::fastmath::floor_to_i64;
+use super::fastmath::{floor_to_i64, floor_to_i64_small, SMALL_FLOOR_LIMIT};
 use super::panoptic::{FrameInput, GridParams, IntegrateStats};
 use super::quantize::{quantize_batch, MAX_CELL_COUNT};
 use super::record::{replaces, Fixed, Layout, RecordShape};
@@ -191,9 +191,9 @@ impl Locator {
             let x = ((r0[0] * px + r0[1] * py) + r0[2] * pz) + r0[3];
             let y = ((r1[0] * px + r1[1] * py) + r1[2] * pz) + r1[3];
             let (qx, qy) = (x / res, y / res);
-            let small = (qx.abs() < SMALL_FLOOR) & (qy.abs() < SMALL_FLOOR);
-            *ix = small_floor(qx);
-            *iy = small_floor(qy);
+            let small = (qx.abs() < SMALL_FLOOR_LIMIT) & (qy.abs() < SMALL_FLOOR_LIMIT);
+            *ix = floor_to_i64_small(qx);
+            *iy = floor_to_i64_small(qy);
             // 0: invalid, 1: cell in ix / iy, 2: valid but far out (the exact scalar path)
             *state = u8::from(ok) << u8::from(!small);
         }
@@ -262,20 +262,6 @@ impl Locator {
 
 /// Points per block of [`Locator::block`].
 const LOCATE_BLOCK: usize = 256;
-/// `|x| < 2^51`: the range of [`small_floor`].
-const SMALL_FLOOR: f64 = 2_251_799_813_685_248.0;
-
-/// `floor(x)` as an integer for `|x| < 2^51` (any bits otherwise), with float adds only,
-/// so it vectorizes without SSE4.1: adding `1.5 * 2^52` rounds `x` to the nearest integer
-/// (every float64 of that binade is an integer), which is then corrected down.
-#[inline(always)]
-fn small_floor(x: f64) -> i64 {
-    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
-    let nearest = (x + MAGIC) - MAGIC;
-    let floor = nearest - if nearest > x { 1.0 } else { 0.0 };
-    ((floor + MAGIC).to_bits() as i64).wrapping_sub(MAGIC.to_bits() as i64)
-}
-
 /// Pass 1's results for one block: cell coordinates and a state per point.
 struct BlockCells {
     ix: [i64; LOCATE_BLOCK],
