@@ -678,7 +678,22 @@ class TileStore:
         decoded here, one file per tile and array, or where this module cannot decode them
         (see :func:`_chunk_dir`) read by zarr ``group_tiles`` x ``group_tiles`` tiles per
         call."""
-        return self._raw_cells(window, group_tiles)
+        t = self.tile_size
+        pieces: list[dict[str, np.ndarray]] = []
+        for group, rel in self._groups(self.tiles_in(window), group_tiles):
+            blocks = self._read_group(group, rel, tuple(CELL_ARRAYS))
+            observed = blocks["counts"] > 0
+            tile, rr, cc = np.nonzero(observed)
+            cells = {name: block[observed] for name, block in blocks.items()}
+            cells["ix"] = (rel[tile, 0] + self._origin[0]) * t + cc
+            cells["iy"] = (rel[tile, 1] + self._origin[1]) * t + rr
+            pieces.append(cells)
+        if not pieces:
+            return empty_raw(self.num_classes)
+        out = {n: np.concatenate([p[n] for p in pieces]) for n in RAW_FIELDS}
+        self._check_ids(out["instances"])
+        order = np.lexsort((out["ix"], out["iy"]))
+        return RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
 
     def class_layers(
         self, method: str, window: GridWindow, *, group_tiles: int = 8
@@ -744,25 +759,6 @@ class TileStore:
             instances = np.zeros(observed.shape, np.int32)
             instances[observed] = cells["instances"]
             yield group, classes, instances
-
-    def _raw_cells(self, window: GridWindow | None, group_tiles: int) -> RawCells:
-        """:meth:`raw_cells`."""
-        t = self.tile_size
-        pieces: list[dict[str, np.ndarray]] = []
-        for group, rel in self._groups(self.tiles_in(window), group_tiles):
-            blocks = self._read_group(group, rel, tuple(CELL_ARRAYS))
-            observed = blocks["counts"] > 0
-            tile, rr, cc = np.nonzero(observed)
-            cells = {name: block[observed] for name, block in blocks.items()}
-            cells["ix"] = (rel[tile, 0] + self._origin[0]) * t + cc
-            cells["iy"] = (rel[tile, 1] + self._origin[1]) * t + rr
-            pieces.append(cells)
-        if not pieces:
-            return empty_raw(self.num_classes)
-        out = {n: np.concatenate([p[n] for p in pieces]) for n in RAW_FIELDS}
-        self._check_ids(out["instances"])
-        order = np.lexsort((out["ix"], out["iy"]))
-        return RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
 
     def _check_ids(self, instances: np.ndarray) -> None:
         """Refuse landmark ids that the landmark table lacks."""
