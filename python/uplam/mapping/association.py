@@ -221,6 +221,7 @@ def associate(
     best_cam = np.full(cand.size, -1, np.int16)
     best_row = np.zeros(cand.size, np.int64)
     best_col = np.zeros(cand.size, np.int64)
+    best_alpha = np.empty((cand.size, k), np.float32)
     for ci, name in enumerate(names):
         cam = calibration.cameras[name]
         per = perception[name]
@@ -241,11 +242,13 @@ def associate(
         rows = np.floor(uv[idx, 1]).astype(np.int64)
         valid = per.valid[rows, cols]
         idx, rows, cols = idx[valid], rows[valid], cols[valid]
-        strength = per.alpha_at(rows, cols).sum(axis=1, dtype=np.float32)
+        pixel_alpha = per.alpha_at(rows, cols)
+        strength = pixel_alpha.sum(axis=1, dtype=np.float32)
         u = (np.float32(per.num_classes) / strength).astype(np.float32)
         better = u < best_u[idx]
         idx, rows, cols, u = idx[better], rows[better], cols[better], u[better]
         best_u[idx] = u
+        best_alpha[idx] = pixel_alpha[better]
         best_cam[idx] = ci
         best_row[idx] = rows
         best_col[idx] = cols
@@ -262,7 +265,7 @@ def associate(
     )
     sel = np.flatnonzero(chosen)
     m = sel.size
-    alpha = np.empty((m, k), np.float32)
+    alpha = best_alpha[sel]
     log_odds = np.empty((m, k), np.float32)
     instance = np.empty(m, np.int32)
     for ci, name in enumerate(names):
@@ -271,7 +274,6 @@ def associate(
             continue
         per = perception[name]
         rows, cols = best_row[sel[mine]], best_col[sel[mine]]
-        alpha[mine] = per.alpha_at(rows, cols)
         log_odds[mine] = pixel_log_odds(per, rows, cols)
         instance[mine] = per.instance[rows, cols]
     source = cand[sel]
