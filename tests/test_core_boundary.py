@@ -7,8 +7,11 @@ import re
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uplam import _core
+from uplam._validation import as_pose
 from uplam.mapping import MapBuilder
 from uplam.mapping.association import AssociationCounts, AugmentedPoints
 
@@ -100,6 +103,96 @@ def test_pose_tolerance_agrees_between_python_and_core():
     pose[3, 3] = 1.0 + 1e-6
     with pytest.raises(ValueError, match="last row"):
         builder.integrate_points(augmented, pose, 1.0)
+
+
+def _reference_pose_check(pose: np.ndarray) -> str | None:
+    """Plain NumPy: why ``pose`` is not a rigid transform (None when it is)."""
+    if not np.all(np.isfinite(pose)):
+        return "NaN or inf"
+    if np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        return "last row"
+    rot = pose[:3, :3]
+    if np.abs(rot @ rot.T - np.eye(3)).max() > 1e-5 or np.linalg.det(rot) <= 0:
+        return "not a rotation matrix"
+    return None
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    yaw=st.floats(-np.pi, np.pi),
+    pitch=st.floats(-np.pi, np.pi),
+    translation=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3),
+    noise_exponent=st.integers(-12, -2),
+    noise_seed=st.integers(0, 2**32 - 1),
+    row_noise=st.sampled_from([0.0, 1e-10, 1e-9, 2e-9, 1e-6]),
+    flip=st.booleans(),
+)
+def test_as_pose_accepts_and_rejects_as_the_numpy_reference(
+    yaw, pitch, translation, noise_exponent, noise_seed, row_noise, flip
+):
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    rot = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array(
+        [[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]
+    )
+    rng = np.random.default_rng(noise_seed)
+    pose = np.eye(4)
+    # noise near the 1e-5 tolerance decides: both sides of it are drawn
+    pose[:3, :3] = rot + rng.uniform(-1, 1, (3, 3)) * 10.0**noise_exponent
+    if flip:
+        pose[:3, 2] *= -1  # a reflection: det < 0
+    pose[:3, 3] = translation
+    pose[3, 3] += row_noise
+    reason = _reference_pose_check(pose)
+    if reason is None:
+        out = as_pose(pose, "pose_x")
+        expected = pose.copy()
+        expected[3] = [0.0, 0.0, 0.0, 1.0]
+        assert out.dtype == np.float64 and out.flags.c_contiguous and out.flags.writeable
+        np.testing.assert_array_equal(out, expected)
+        assert not np.shares_memory(out, pose)
+    else:
+        with pytest.raises(ValueError, match=rf"^pose_x: .*{reason}"):
+            as_pose(pose, "pose_x")
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        (np.eye(3), r"pose_x: expected shape \(4, 4\), got \(3, 3\)"),
+        (np.eye(4, dtype=np.float32)[::-1][::-1], None),  # converted, accepted
+        (np.eye(4).tolist(), None),
+        (np.asfortranarray(np.eye(4)), None),
+        (np.eye(8)[::2, ::2], None),  # a strided view
+        ([["a"] * 4] * 4, "pose_x: expected numbers"),
+        (np.full((4, 4), np.nan), "pose_x: pose contains NaN or inf"),
+    ],
+)
+def test_as_pose_converts_array_likes_and_names_the_argument(value, message):
+    if message is None:
+        np.testing.assert_array_equal(as_pose(value, "pose_x"), np.eye(4))
+    else:
+        with pytest.raises(ValueError, match=message):
+            as_pose(value, "pose_x")
+
+
+def test_augmented_points_know_whether_they_hold_instances():
+    def points(instance):
+        m = len(instance)
+        return AugmentedPoints(
+            points=np.zeros((m, 3), np.float32),
+            alpha=np.full((m, 4), 2.0, np.float32),
+            uncertainty=np.full(m, 0.5, np.float32),
+            instance=np.asarray(instance, np.int32),
+            log_odds=np.zeros((m, 4), np.float32),
+            camera=np.zeros(m, np.int16),
+            source_index=np.arange(m, dtype=np.int64),
+            cameras=("front",),
+            counts=AssociationCounts(),
+        )
+
+    assert not points([]).has_instances
+    assert not points([0, 0, -3]).has_instances
+    assert points([0, 7, 0]).has_instances
 
 
 def test_dtype_errors_use_numpy_names():

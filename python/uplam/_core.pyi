@@ -27,6 +27,7 @@ __all__ = [
     "UplamError",
     "__version__",
     "cell_indices",
+    "checked_rigid_pose",
     "evidential_logits",
     "gaussian_blur",
     "kld_required_particles",
@@ -49,6 +50,10 @@ def transform_points_se2(
     points: npt.NDArray[np.float64], pose: tuple[float, float, float]
 ) -> npt.NDArray[np.float64]:
     """(N, 2) float64 points -> (N, 2) float64, target <- source by (x, y, yaw)."""
+
+def checked_rigid_pose(pose: npt.NDArray[np.float64], name: str) -> npt.NDArray[np.float64]:
+    """A new (4, 4) float64 copy of a rigid transform (finite, R R^T within 1e-5 of I, det R
+    > 0, last row within 1e-9 of [0, 0, 0, 1], then set exactly); ValueError naming ``name``."""
 
 def cell_indices(points: npt.NDArray[np.float64], resolution: float) -> npt.NDArray[np.int64]:
     """(N, 2) float64 meters -> (N, 2) int64 floor(points / resolution)."""

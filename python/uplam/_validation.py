@@ -8,6 +8,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from uplam import _core
+
 
 def as_array(
     value: object,
@@ -103,22 +105,19 @@ def _holds_text(source: np.ndarray) -> bool:
 
 def as_pose(value: object, name: str) -> np.ndarray:
     """A (4, 4) float64 rigid transform with a finite, orthonormal rotation block (``R R^T``
-    within 1e-5 of the identity, det R > 0; the last row within 1e-9 of [0, 0, 0, 1])."""
-    pose = as_array(value, name, (4, 4), np.float64, copy=True)
-    if not np.all(np.isfinite(pose)):
-        raise ValueError(f"{name}: pose contains NaN or inf")
-    if np.abs(pose[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
-        raise ValueError(f"{name}: last row of a rigid transform must be [0, 0, 0, 1]")
-    rot = pose[:3, :3]
-    deviation = float(np.abs(rot @ rot.T - np.eye(3)).max())
-    if deviation > 1e-5 or np.linalg.det(rot) <= 0:
-        raise ValueError(
-            f"{name}: the 3x3 block is not a rotation matrix (R R^T differs from the identity "
-            f"by {deviation:.2g}, at most 1e-5 is allowed; det R must be > 0)"
-        )
-    # within the tolerance the last row is exact, as the compiled core requires
-    pose[3] = [0.0, 0.0, 0.0, 1.0]
-    return pose
+    within 1e-5 of the identity, det R > 0; the last row within 1e-9 of [0, 0, 0, 1], which
+    comes back exact, as the compiled core requires). Always a new array."""
+    # the check is the compiled core's (one rule for both layers); a numpy array that needs no
+    # conversion skips as_array, whose dozen numpy calls cost up to 0.1 ms with cold caches
+    # (once per frame of map building)
+    if not (
+        type(value) is np.ndarray
+        and value.dtype == np.float64
+        and value.shape == (4, 4)
+        and value.flags.c_contiguous
+    ):
+        value = as_array(value, name, (4, 4), np.float64)
+    return _core.checked_rigid_pose(value, name)
 
 
 def as_integer(value: object, name: str, *, minimum: int | None = None) -> int:

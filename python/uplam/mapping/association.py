@@ -106,6 +106,14 @@ class AugmentedPoints:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if not isinstance(self.counts, AssociationCounts):
             raise ValueError("counts: expected AssociationCounts")
+        # read here, where association has just written the ids: map building asks for it
+        # once per frame, when the array has long left the cache
+        object.__setattr__(self, "_has_instances", bool(np.any(self.instance > 0)))
+
+    @property
+    def has_instances(self) -> bool:
+        """Whether some point carries an instance id (> 0)."""
+        return self._has_instances  # type: ignore[attr-defined]
 
     @property
     def num_points(self) -> int:

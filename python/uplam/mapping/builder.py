@@ -274,16 +274,17 @@ class MapBuilder:
     ) -> tuple[np.ndarray | None, int, int]:
         """Per point landmark id (M,) int32 (0 = none) or None when the frame has no kept
         instance, and the kept and dropped instance counts."""
-        lm = self.config.landmarks
         things = self.taxonomy.thing_ids
-        candidates = augmented.instance > 0
-        if things and candidates.any():
-            candidates &= np.isin(
-                np.argmax(augmented.alpha, axis=1), np.asarray(things, dtype=np.int64)
-            )
-        if not things or not candidates.any():
+        if not things or not augmented.has_instances:
             self._tracker.update([])
             return None, 0, 0
+        candidates = (augmented.instance > 0) & np.isin(
+            np.argmax(augmented.alpha, axis=1), np.asarray(things, dtype=np.int64)
+        )
+        if not candidates.any():
+            self._tracker.update([])
+            return None, 0, 0
+        lm = self.config.landmarks
         instances = extract_instances(
             augmented, pose_world_lidar, things, mad_factor=lm.mad_factor, min_points=lm.min_points
         )

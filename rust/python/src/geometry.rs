@@ -62,7 +62,29 @@ fn cell_indices<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// checked_rigid_pose(pose, name) -> (4, 4) float64: a new array holding `pose`, which must
+/// be a (4, 4) float64 C-contiguous rigid transform (see `validate::rigid_pose`), with its
+/// last row set to exactly [0, 0, 0, 1]. Errors name the argument `name`.
+#[pyfunction]
+fn checked_rigid_pose<'py>(
+    py: Python<'py>,
+    pose: &Bound<'py, PyAny>,
+    name: &str,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let (r, t) = validate::rigid_pose(pose, name)?;
+    let mut out = Array2::<f64>::zeros((4, 4));
+    for i in 0..3 {
+        for j in 0..3 {
+            out[[i, j]] = r[(i, j)];
+        }
+        out[[i, 3]] = t[i];
+    }
+    out[[3, 3]] = 1.0;
+    Ok(out.into_pyarray(py))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(checked_rigid_pose, m)?)?;
     m.add_function(wrap_pyfunction!(transform_points_se2, m)?)?;
     m.add_function(wrap_pyfunction!(cell_indices, m)?)?;
     Ok(())

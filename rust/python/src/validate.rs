@@ -60,7 +60,7 @@ pub fn array<'py, T: Element>(
 
 /// A (4, 4) float64 rigid transform: its rotation block and translation. The last row must
 /// be within 1e-9 of `[0, 0, 0, 1]` and `R R^T` within 1e-5 of the identity with det R > 0
-/// (the tolerances of `uplam._validation.as_pose`).
+/// (`uplam._validation.as_pose` calls this check through `checked_rigid_pose`).
 pub fn rigid_pose(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Matrix3<f64>, Vector3<f64>)> {
     let arr = array::<f64>(obj, name, &[Some(4), Some(4)], "(4, 4)")?;
     let v = arr.as_slice()?;
@@ -77,9 +77,10 @@ pub fn rigid_pose(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Matrix3<f64>,
     }
     let r = Matrix3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
     let err = (r * r.transpose() - Matrix3::identity()).abs().max();
-    if err > 1e-5 || r.determinant() <= 0.0 {
+    if !(err <= 1e-5 && r.determinant() > 0.0) {
         return Err(InvalidParameterError::new_err(format!(
-            "{name}: the 3x3 block is not a rotation matrix"
+            "{name}: the 3x3 block is not a rotation matrix (R R^T differs from the identity \
+             by {err:.1e}, at most 1e-5 is allowed; det R must be > 0)"
         )));
     }
     Ok((r, Vector3::new(v[3], v[7], v[11])))
