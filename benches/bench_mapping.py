@@ -8,7 +8,10 @@ cell index, evidence sums + count (evidential), sums of the given log-odds log(q
 the latest measurement by (timestamp, S) (latest).
 
 - Rust: ``MapBuilder.integrate_points`` (the package's per-frame integration, sparse tiles,
-  fixed-point sums), all frames into a fresh map.
+  fixed-point sums), all frames into a fresh map. Each timed run starts after the previous
+  run's map is freed, as the grid kernel's run (``_core.PanopticGrid.integrate`` alone) does;
+  the warm-up run, which no best-of counts, is printed too: the process's first map, in
+  memory new to the process (a page fault per 4 KiB page on first use, as in ``uplam map``).
 - NumPy: the fastest plain NumPy we found, timed in the same run: dense float64 arrays over
   the drive's bounding box (no hashing, no sparsity: an advantage for NumPy), updated either
   with ``np.add.at`` or with ``np.bincount`` over the frame's window; the faster one counts.
@@ -166,6 +169,9 @@ def main() -> None:
     state = {}
 
     def rust() -> None:
+        # the previous run's map goes first, as the kernel's grid goes when its run returns:
+        # both then build in memory the process has used before (page faults aside)
+        state.pop("map", None)
         b = MapBuilder(cfg)
         for aug, pose, ts in frames:
             b.integrate_points(aug, pose, ts)
@@ -176,8 +182,9 @@ def main() -> None:
         for aug, pose, ts in frames:
             g.integrate(aug.points, pose, aug.alpha, aug.log_odds, None, ts)
 
-    # a first (warm-up) run gives the drive's window, for the dense NumPy arrays
-    rust()
+    # a first (warm-up) run gives the drive's window, for the dense NumPy arrays; it is also
+    # the process's first map, in memory new to the process (every page faults on first use)
+    t_first = best_time(rust, 1, warm_up=False)
     w = state["map"].window()
     runs = {"rust": rust, "kernel": kernel}
     for variant in ("add.at", "bincount"):
@@ -222,6 +229,7 @@ def main() -> None:
     )
     print(f"rust  MapBuilder.integrate_points  {pps_rust / 1e6:8.2f} M points/s")
     print(f"rust  grid kernel only             {n_points / t_kernel / 1e6:8.2f} M points/s")
+    print(f"rust  MapBuilder, first map        {n_points / t_first / 1e6:8.2f} M points/s")
     for variant, t in t_numpy.items():
         print(f"numpy {variant:28s} {n_points / t / 1e6:8.2f} M points/s")
     print(f"ratio (rust / fastest numpy)       {pps_rust / pps_numpy:8.2f}")
@@ -240,6 +248,7 @@ def main() -> None:
                     "ratio": pps_rust / pps_numpy,
                     "bytes_per_cell": m.bytes_per_cell,
                     "points_per_s_rust_kernel": n_points / t_kernel,
+                    "points_per_s_rust_first_map": n_points / t_first,
                     "numpy_variant": best_variant,
                     "frames": args.frames,
                     "points_per_frame": args.points,
