@@ -65,6 +65,27 @@ def test_projection_of_point_ahead():
     assert depth[0] == pytest.approx(5.0) and np.all(np.isnan(uv[1]))
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 300), columns=st.sampled_from([3, 4]))
+def test_projection_matches_the_matrix_product_reference(seed, n, columns):
+    rng = np.random.default_rng(seed)
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    if np.linalg.det(rot) < 0:
+        rot[:, 0] *= -1
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rot, rng.normal(0, 2, 3)
+    K = np.array([[rng.uniform(100, 900), 0, 320], [0, rng.uniform(100, 900), 96], [0, 0, 1.0]])
+    cam = CameraCalibration("c", K, 640, 192, T)
+    pts = rng.normal(0, 20, (n, columns)).astype(np.float32)
+    uv, depth = cam.project(pts)
+    # plain NumPy: K (R p + t), then the perspective division
+    pix = (pts[:, :3].astype(np.float64) @ rot.T + T[:3, 3]) @ K.T
+    ahead = pix[:, 2] > 0.1  # near 0 the depth's rounding would dominate uv
+    np.testing.assert_allclose(depth, pix[:, 2], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(uv[ahead], pix[ahead, :2] / pix[ahead, 2:], rtol=1e-9, atol=1e-9)
+    assert np.all(np.isnan(uv[depth <= 0]))
+
+
 def test_calibration_round_trip_and_validation():
     cal = Calibration({"front": camera()}, np.eye(4))
     back = Calibration.from_dict(cal.to_dict())

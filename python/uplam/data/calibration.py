@@ -51,8 +51,11 @@ class CameraCalibration:
         if pts.ndim != 2 or pts.shape[1] < 3:
             raise ValueError(f"points_lidar: expected shape (N, 3+), got {pts.shape}")
         xyz = pts[:, :3].astype(np.float64, copy=False)
-        cam = xyz @ self.T_cam_lidar[:3, :3].T + self.T_cam_lidar[:3, 3]
-        pix = cam @ self.intrinsics.T
+        # einsum, not matmul: numpy hands an (N, 3) @ (3, 3) product to its BLAS, whose
+        # threads then spin beside the Rust pool's for a while; on a 2-core machine map
+        # building took 3-4 times as long (docs/mapping.md, Performance)
+        cam = np.einsum("nj,ij->ni", xyz, self.T_cam_lidar[:3, :3]) + self.T_cam_lidar[:3, 3]
+        pix = np.einsum("nj,ij->ni", cam, self.intrinsics)
         depth = pix[:, 2].copy()
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = pix[:, :2] / depth[:, None]
