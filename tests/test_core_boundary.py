@@ -3,7 +3,10 @@ the exception classes form one hierarchy, and values the kernels would misread a
 
 from __future__ import annotations
 
+import os
 import re
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -313,3 +316,47 @@ def test_negative_counts_and_seeds_name_the_argument(name):
 def test_numpy_integers_are_accepted_as_integers():
     assert _core.resample(_WEIGHTS, np.int32(3), "systematic", np.uint64(7)).shape == (3,)
     assert _GRID.dense("evidential", np.int64(-5), 0, np.uint8(2), 1, False)[1].shape == (1, 2)
+
+
+def _parallel_core_calls() -> None:
+    """One call of each parallel kernel family: grid, scoring, geometry."""
+    rng = np.random.default_rng(0)
+    m = 50_000
+    grid = _core.PanopticGrid(0.2, 64, 4)
+    grid.integrate(
+        rng.uniform(-50, 50, (m, 3)).astype(np.float32),
+        np.eye(4),
+        rng.uniform(1, 5, (m, 4)).astype(np.float32),
+        np.zeros((m, 4), np.float32),
+        None,
+        1.0,
+    )
+    grid.dense("evidential", -250, -250, 500, 500, False)
+    _score(particles=rng.uniform(0, 2, (2000, 3)))
+    _core.cell_indices(rng.uniform(-5, 5, (m, 2)), 0.1)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork (POSIX)")
+def test_a_process_forked_after_parallel_calls_can_make_them():
+    # rayon's global pool has no threads in a forked child: its first parallel call waited
+    # forever (fork is how Python's data loaders and multiprocessing start workers on Linux)
+    _parallel_core_calls()
+    pid = os.fork()
+    if pid == 0:  # the child: exit status 0 once every call returned, 1 if one raised
+        code = 1
+        try:
+            _parallel_core_calls()
+            code = 0
+        finally:
+            os._exit(code)
+    deadline = time.monotonic() + 60.0
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child's parallel calls did not return within 60 s")
+        time.sleep(0.05)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0

@@ -6,7 +6,8 @@ use numpy::{IntoPyArray, PyArray2};
 use pyo3::prelude::*;
 use uplam_core::geometry;
 
-use crate::errors::{core_err, ShapeError};
+use crate::errors::ShapeError;
+use crate::pool::detached;
 use crate::validate;
 
 /// transform_points_se2(points, pose) -> (N, 2) float64: target <- source points.
@@ -28,12 +29,10 @@ fn transform_points_se2<'py>(
     let iso = Isometry2::new(Vector2::new(x, y), yaw);
     let src = arr.as_slice()?;
     let n = src.len() / 2;
-    let out = py
-        .detach(|| {
-            let mut out = vec![0.0; src.len()];
-            geometry::transform_points_se2(src, &iso, &mut out).map(|_| out)
-        })
-        .map_err(core_err)?;
+    let out = detached(py, || {
+        let mut out = vec![0.0; src.len()];
+        geometry::transform_points_se2(src, &iso, &mut out).map(|_| out)
+    })?;
     let out = Array2::from_shape_vec((n, 2), out)
         .map_err(|e| ShapeError::new_err(format!("points: {e}")))?;
     Ok(out.into_pyarray(py))
@@ -51,12 +50,10 @@ fn cell_indices<'py>(
     let arr = validate::array::<f64>(points, "points", &[None, Some(2)], "(N, 2)")?;
     let src = arr.as_slice()?;
     let n = src.len() / 2;
-    let out = py
-        .detach(|| {
-            let mut out = vec![0_i64; src.len()];
-            geometry::cell_indices(src, resolution, &mut out).map(|_| out)
-        })
-        .map_err(core_err)?;
+    let out = detached(py, || {
+        let mut out = vec![0_i64; src.len()];
+        geometry::cell_indices(src, resolution, &mut out).map(|_| out)
+    })?;
     let out = Array2::from_shape_vec((n, 2), out)
         .map_err(|e| ShapeError::new_err(format!("points: {e}")))?;
     Ok(out.into_pyarray(py))

@@ -9,6 +9,7 @@ mod errors;
 mod geometry;
 mod localization;
 mod mapping;
+mod pool;
 mod simulation;
 mod validate;
 

@@ -9,6 +9,7 @@ use uplam_core::localization::{
 };
 
 use crate::errors::{core_err, InvalidParameterError, ShapeError};
+use crate::pool::detached;
 use crate::validate;
 
 type ScoreArrays<'py> = (
@@ -97,12 +98,10 @@ fn score_particles<'py>(
         uncertainty: lu.as_slice()?,
         instances: li.as_slice()?,
     };
-    let scores = py
-        .detach(|| {
-            let global = GlobalRaster::new(labels, inst, flagged, ix0, iy0, nx, ny, resolution)?;
-            loc::score_particles(&global, &local, parts, &opts)
-        })
-        .map_err(core_err)?;
+    let scores = detached(py, || {
+        let global = GlobalRaster::new(labels, inst, flagged, ix0, iy0, nx, ny, resolution)?;
+        loc::score_particles(&global, &local, parts, &opts)
+    })?;
     Ok((
         Array1::from(scores.log_weight).into_pyarray(py),
         Array1::from(scores.class_score).into_pyarray(py),

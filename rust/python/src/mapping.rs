@@ -13,6 +13,7 @@ use uplam_core::grid::{
 };
 
 use crate::errors::{core_err, InvalidParameterError, ShapeError};
+use crate::pool::detached;
 use crate::validate;
 
 fn aggregator(method: &str) -> PyResult<Aggregator> {
@@ -192,7 +193,7 @@ impl PyPanopticGrid {
             timestamp,
         };
         let grid = &mut self.inner;
-        let stats = py.detach(|| grid.integrate(&input)).map_err(core_err)?;
+        let stats = detached(py, || grid.integrate(&input))?;
         let out = PyDict::new(py);
         out.set_item("integrated", stats.integrated)?;
         out.set_item("invalid", stats.invalid)?;
@@ -213,7 +214,7 @@ impl PyPanopticGrid {
         let pairs = remap_pairs(remap_from, remap_to)?;
         let grid = &mut self.inner;
         let src = &other.inner;
-        py.detach(|| grid.merge_from(src, &pairs)).map_err(core_err)
+        detached(py, || grid.merge_from(src, &pairs))
     }
 
     /// remap_instances(remap_from, remap_to): in the instance layer, landmark id
@@ -226,13 +227,13 @@ impl PyPanopticGrid {
     ) -> PyResult<()> {
         let pairs = remap_pairs(remap_from, remap_to)?;
         let grid = &mut self.inner;
-        py.detach(|| grid.remap_instances(&pairs)).map_err(core_err)
+        detached(py, || grid.remap_instances(&pairs))
     }
 
     /// Inclusive (ix_min, iy_min, ix_max, iy_max) of the observed cells, or None.
-    fn bounds(&self, py: Python<'_>) -> Option<(i64, i64, i64, i64)> {
+    fn bounds(&self, py: Python<'_>) -> PyResult<Option<(i64, i64, i64, i64)>> {
         let grid = &self.inner;
-        py.detach(|| grid.bounds())
+        detached(py, || Ok(grid.bounds()))
     }
 
     /// dense(method, ix0, iy0, nx, ny, with_probabilities) ->
@@ -256,9 +257,7 @@ impl PyPanopticGrid {
         let m = aggregator(method)?;
         let grid = &self.inner;
         let w = Window { ix0, iy0, nx, ny };
-        let layers = py
-            .detach(|| grid.dense(m, w, with_probabilities))
-            .map_err(core_err)?;
+        let layers = detached(py, || grid.dense(m, w, with_probabilities))?;
         let mut out = layers_to_py(py, layers, &[ny, nx], grid.params().num_classes)?;
         if !with_probabilities {
             out.0 = None;
@@ -285,7 +284,7 @@ impl PyPanopticGrid {
     )> {
         let m = aggregator(method)?;
         let grid = &self.inner;
-        let cells = py.detach(|| grid.sparse(m, with_probabilities));
+        let cells = detached(py, || Ok(grid.sparse(m, with_probabilities)))?;
         let n = cells.ix.len();
         let ix = Array1::from_vec(cells.ix).into_pyarray(py).into_any();
         let iy = Array1::from_vec(cells.iy).into_pyarray(py).into_any();
@@ -307,7 +306,7 @@ impl PyPanopticGrid {
     fn raw<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let grid = &self.inner;
         let k = grid.params().num_classes;
-        let raw = py.detach(|| grid.raw());
+        let raw = detached(py, || Ok(grid.raw()))?;
         let m = raw.ix.len();
         let out = PyDict::new(py);
         out.set_item("ix", Array1::from_vec(raw.ix).into_pyarray(py))?;
@@ -379,9 +378,7 @@ impl PyPanopticGrid {
             latest_timestamp: lt.as_slice()?.to_vec(),
             instances: inst.as_slice()?.to_vec(),
         };
-        let grid = py
-            .detach(|| PanopticGrid::from_raw(params, &raw))
-            .map_err(core_err)?;
+        let grid = detached(py, || PanopticGrid::from_raw(params, &raw))?;
         Ok(PyPanopticGrid { inner: grid })
     }
 }

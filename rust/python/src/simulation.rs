@@ -12,9 +12,8 @@ use uplam_core::sim::{
     PinholeSpec, Primitive, Scene, Shape, YawBox,
 };
 
-use uplam_core::parallel;
-
 use crate::errors::{core_err, InvalidParameterError, ShapeError};
+use crate::pool::detached;
 use crate::validate;
 
 /// A (4, 4) float64 rigid transform -> Isometry3, rejecting non-rigid matrices.
@@ -235,9 +234,7 @@ impl SimScene {
             max_range,
         };
         let scene = &self.scene;
-        let records = py
-            .detach(|| parallel::install(|| lidar_scan(scene, &pose, &spec)).and_then(|r| r))
-            .map_err(core_err)?;
+        let records = detached(py, || lidar_scan(scene, &pose, &spec))?;
         records_to_dict(py, records, &[spec.elevations.len(), azimuth_steps], false)
     }
 
@@ -277,9 +274,7 @@ impl SimScene {
             max_depth,
         };
         let scene = &self.scene;
-        let records = py
-            .detach(|| parallel::install(|| render_camera(scene, &pose, &spec)).and_then(|r| r))
-            .map_err(core_err)?;
+        let records = detached(py, || render_camera(scene, &pose, &spec))?;
         records_to_dict(py, records, &[height, width], true)
     }
 
@@ -301,9 +296,7 @@ impl SimScene {
         let t = validate::array::<f64>(t_max, "t_max", &[None], "(N,) or (1,)")?;
         let (os, ds, ts) = (o.as_slice()?, d.as_slice()?, t.as_slice()?);
         let scene = &self.scene;
-        let records = py
-            .detach(|| parallel::install(|| cast_rays(scene, os, ds, ts)).and_then(|r| r))
-            .map_err(core_err)?;
+        let records = detached(py, || cast_rays(scene, os, ds, ts))?;
         records_to_dict(py, records, &[n], true)
     }
 }
@@ -330,14 +323,9 @@ fn gaussian_blur<'py>(
     let img = validate::array::<f32>(image, "image", &[None, None, None], "(H, W, C)")?;
     let sh = shape_of(image, "image")?;
     let data = img.as_slice()?;
-    let out = py
-        .detach(|| {
-            parallel::install(|| {
-                evidence::gaussian_blur(data, sh[0], sh[1], sh[2], sigma, truncate)
-            })
-            .and_then(|r| r)
-        })
-        .map_err(core_err)?;
+    let out = detached(py, || {
+        evidence::gaussian_blur(data, sh[0], sh[1], sh[2], sigma, truncate)
+    })?;
     arr(py, out, &sh).map_err(|e| ShapeError::new_err(format!("image: {e}")))
 }
 
@@ -410,37 +398,32 @@ fn evidential_logits<'py>(
         pr.as_slice()?,
         mc.as_slice()?,
     );
-    let ev = py
-        .detach(|| {
-            parallel::install(|| {
-                let coarse = |data, channels| CoarseField {
-                    data,
-                    hc: nsh[0],
-                    wc: nsh[1],
-                    channels,
-                    factor: noise_factor,
-                };
-                let calib = CoarseField {
-                    data: mc,
-                    hc: msh[0],
-                    wc: msh[1],
-                    channels: 1,
-                    factor: miscalibration_factor,
-                };
-                evidence::evidential_logits(
-                    sc,
-                    dist,
-                    h,
-                    w,
-                    &coarse(nz, c),
-                    &coarse(pr, c),
-                    &calib,
-                    &model,
-                )
-            })
-            .and_then(|r| r)
-        })
-        .map_err(core_err)?;
+    let ev = detached(py, || {
+        let coarse = |data, channels| CoarseField {
+            data,
+            hc: nsh[0],
+            wc: nsh[1],
+            channels,
+            factor: noise_factor,
+        };
+        let calib = CoarseField {
+            data: mc,
+            hc: msh[0],
+            wc: msh[1],
+            channels: 1,
+            factor: miscalibration_factor,
+        };
+        evidence::evidential_logits(
+            sc,
+            dist,
+            h,
+            w,
+            &coarse(nz, c),
+            &coarse(pr, c),
+            &calib,
+            &model,
+        )
+    })?;
     let err = |e: numpy::ndarray::ShapeError| ShapeError::new_err(format!("scores: {e}"));
     let k = c.saturating_sub(1);
     let logits = arr(py, ev.logits, &[h, w, k]).map_err(err)?;
@@ -565,9 +548,7 @@ fn shade_rgb<'py>(
         pixel_noise,
         noise_seed,
     };
-    let img = py
-        .detach(|| parallel::install(|| shading::shade_rgb(&view, &params)).and_then(|r| r))
-        .map_err(core_err)?;
+    let img = detached(py, || shading::shade_rgb(&view, &params))?;
     arr(py, img, &[h, w, 3]).map_err(|e| ShapeError::new_err(format!("material: {e}")))
 }
 
