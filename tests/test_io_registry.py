@@ -33,6 +33,21 @@ def test_atomic_write_uses_default_file_mode(tmp_path):
     assert os.stat(target).st_mode & 0o777 == os.stat(plain).st_mode & 0o777
 
 
+def test_atomic_write_leaves_the_process_umask_alone(tmp_path, monkeypatch):
+    # reading the umask means setting it: another thread's file created meanwhile got 0666
+    import os
+
+    def refuse(mask: int) -> int:
+        raise AssertionError("os.umask called")
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    monkeypatch.setattr(os, "umask", refuse)
+    atomic_write_text(tmp_path / "new.txt", "x")
+    assert os.stat(tmp_path / "new.txt").st_mode & 0o777 == os.stat(plain).st_mode & 0o777
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.txt", "plain.txt"]
+
+
 def test_atomic_write_follows_links_and_keeps_permissions(tmp_path):
     import os
 

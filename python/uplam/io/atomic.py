@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -27,13 +27,13 @@ def atomic_write(path: str | Path) -> Iterator[BinaryIO]:
         target = target.resolve()
     target.parent.mkdir(parents=True, exist_ok=True)
     try:
-        mode = target.stat().st_mode & 0o7777
+        existing: int | None = target.stat().st_mode & 0o7777
     except FileNotFoundError:
-        mode = 0o666 & ~_current_umask()
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    tmp = Path(tmp_name)
+        existing = None
+    fd, tmp = _create_temporary(target)
     try:
-        os.chmod(fd, mode)  # mkstemp creates 0600
+        if existing is not None:
+            os.chmod(fd, existing)
         with os.fdopen(fd, "wb") as handle:
             yield handle
             handle.flush()
@@ -44,10 +44,21 @@ def atomic_write(path: str | Path) -> Iterator[BinaryIO]:
         raise
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _create_temporary(target: Path) -> tuple[int, Path]:
+    """A new file beside ``target``, opened for writing, with mode 0666 less the umask.
+
+    The kernel applies the umask at creation: reading it needs ``os.umask``, which sets the
+    process-wide mask for a moment, so files that other threads create meanwhile got 0666.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL
+    flags |= getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        tmp = target.parent / f".{target.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{target.parent}: no free name for a temporary file")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
