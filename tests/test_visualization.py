@@ -69,3 +69,23 @@ def test_figures_are_png(tmp_path):
     files.append(plot_calibration_curves({"m": curve}, tmp_path / "fig6.png", dpi=40))
     for f in files:
         assert f.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_figures_leave_the_callers_matplotlib_backend_and_figures_alone(tmp_path):
+    import matplotlib
+
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")  # a backend of the caller's; the package must not switch it
+    import matplotlib.pyplot as plt
+
+    try:
+        mine = plt.figure()
+        p = toy_panels()
+        plot_map_panels([("map", p)], PAPER_TAXONOMY, tmp_path / "fig5.png", dpi=30)
+        curve = calibration_curve(np.array([0.1, 0.5, 0.9]), np.array([True, True, False]))
+        plot_calibration_curves({"m": curve}, tmp_path / "fig6.png", dpi=30)
+        assert matplotlib.get_backend() == "svg"
+        assert plt.get_fignums() == [mine.number]  # none of the package's figures in pyplot
+        plt.close(mine)
+    finally:
+        matplotlib.use(before)

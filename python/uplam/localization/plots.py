@@ -25,15 +25,13 @@ _PANELS = (
 
 def plot_errors(runs: Sequence[LocalizationRun], path: str | Path, title: str = "") -> None:
     """Per-frame errors of every run (one line per seed), four panels, written as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from uplam.visualization._figures import new_figure
 
     usable = [r for r in runs if r.errors is not None]
     if not usable:
         raise ValueError("runs: none has errors (the dataset has no reference poses)")
-    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    fig = new_figure(figsize=(9, 9))
+    axes = fig.subplots(4, 1, sharex=True)
     for run in usable:
         errors = run.errors
         if errors is None:  # filtered out above; narrows the type
@@ -53,7 +51,6 @@ def plot_errors(runs: Sequence[LocalizationRun], path: str | Path, title: str = 
     fig.tight_layout()
     with atomic_write(Path(path)) as handle:
         fig.savefig(handle, format="png", dpi=120)
-    plt.close(fig)
 
 
 def map_overview(
@@ -123,12 +120,9 @@ def plot_trajectories_on_map(
     estimate, as PNG (1100 pixels wide: the map raster of at most ``max_side`` pixels a side
     is drawn at about one raster pixel per image pixel). Cells without a class are white; the
     legend names the classes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
+    from uplam.visualization._figures import new_figure
     from uplam.visualization.maps import colorize_classes
 
     if not runs:
@@ -152,7 +146,8 @@ def plot_trajectories_on_map(
     x0, y0 = region.ix0 * res, region.iy0 * res
     extent = (x0, x0 + image.shape[1] * stride * res, y0, y0 + image.shape[0] * stride * res)
     aspect = image.shape[0] / max(image.shape[1], 1)
-    fig, ax = plt.subplots(figsize=(10.0, min(14.0, max(3.5, 9.0 * aspect)) + 0.8))
+    fig = new_figure(figsize=(10.0, min(14.0, max(3.5, 9.0 * aspect)) + 0.8))
+    ax = fig.subplots()
     ax.imshow(
         colorize_classes(image, taxonomy, image != VOID_ID),
         origin="lower",
@@ -191,4 +186,3 @@ def plot_trajectories_on_map(
     fig.tight_layout()
     with atomic_write(Path(path)) as handle:
         fig.savefig(handle, format="png", dpi=110)
-    plt.close(fig)

@@ -16,7 +16,7 @@ from uplam.classes import VOID_ID, ClassTaxonomy
 from uplam.data.ground_truth import GroundTruthMap
 from uplam.evaluation.windows import align_to_window
 from uplam.geometry.grid import GridWindow
-from uplam.visualization._figures import pyplot, save_png
+from uplam.visualization._figures import new_figure, save_png
 
 UNOBSERVED_RGB = (255, 255, 255)
 """Cells without information (never observed, or outside the ground truth)."""
@@ -147,17 +147,11 @@ def plot_map_panels(
     """
     if not rows:
         raise ValueError("rows: need at least one row of panels")
-    plt = pyplot()
     from matplotlib.patches import Patch
 
     heights = [max(0.3, p.window.ny / max(p.window.nx, 1)) for _, p in rows]
-    fig, axes = plt.subplots(
-        len(rows),
-        4,
-        figsize=(4 * panel_inches, panel_inches * sum(heights) + 0.9),
-        gridspec_kw={"height_ratios": heights},
-        squeeze=False,
-    )
+    fig = new_figure(figsize=(4 * panel_inches, panel_inches * sum(heights) + 0.9))
+    axes = fig.subplots(len(rows), 4, gridspec_kw={"height_ratios": heights}, squeeze=False)
     mappable = None
     for r, (label, p) in enumerate(rows):
         ext = _extent(p.window)
@@ -216,10 +210,10 @@ def plot_trajectory_on_map(
 ) -> Path:
     """The paper's Fig. 1: the predicted map with the ground-truth and estimated trajectories
     ((N, 2) world meters each) and particle clouds ((P, 2+) world x, y per snapshot)."""
-    plt = pyplot()
     w = panels.window
     aspect = w.ny / max(w.nx, 1)
-    fig, ax = plt.subplots(figsize=(8.0, max(3.0, 8.0 * aspect) + 0.6))
+    fig = new_figure(figsize=(8.0, max(3.0, 8.0 * aspect) + 0.6))
+    ax = fig.subplots()
     ax.imshow(
         colorize_classes(panels.classes, taxonomy, panels.observed),
         origin="lower",

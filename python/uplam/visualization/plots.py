@@ -9,7 +9,7 @@ import numpy as np
 
 from uplam.evaluation.calibration import CalibrationCurve
 from uplam.localization.errors import FrameErrors
-from uplam.visualization._figures import pyplot, save_png
+from uplam.visualization._figures import new_figure, save_png
 
 _PANELS = (
     ("translational", "translational [m]"),
@@ -31,9 +31,9 @@ def plot_error_over_time(
     timestamps: (N,) seconds."""
     if not variants:
         raise ValueError("variants: need at least one variant")
-    plt = pyplot()
     t = np.asarray(timestamps, dtype=np.float64)
-    fig, axes = plt.subplots(len(_PANELS), 1, figsize=(8.0, 6.5), sharex=True)
+    fig = new_figure(figsize=(8.0, 6.5))
+    axes = fig.subplots(len(_PANELS), 1, sharex=True)
     for label, runs in variants.items():
         if not runs:
             raise ValueError(f"variants[{label!r}]: no runs")
@@ -66,8 +66,8 @@ def plot_calibration_curves(
     diagonal of perfect calibration; the legend gives each uECE in percent."""
     if not curves:
         raise ValueError("curves: need at least one curve")
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5.0, 4.6))
+    fig = new_figure(figsize=(5.0, 4.6))
+    ax = fig.subplots()
     ax.plot([0, 1], [0, 1], color="gray", lw=0.8, ls=":", label="perfectly calibrated")
     for label, curve in curves.items():
         keep = curve.counts > 0
