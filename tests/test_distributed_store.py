@@ -312,6 +312,48 @@ def test_class_layers_equal_the_maps_classes_with_ties(tmp_path):
         TileStore(path, cached_tiles=-1)
 
 
+def test_threads_sharing_a_store_read_the_same_layers(tmp_path):
+    import threading
+
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+
+    rng = np.random.default_rng(8)
+    pm = PanopticMap.from_raw_cells(_random_raw(rng), PAPER_TAXONOMY, 0.1, 8, _landmarks([1, 2, 3]))
+    path = write_map(pm, tmp_path / "shared.zarr", block_tiles=2).path
+    full = pm.window()
+    windows = []
+    for _ in range(24):
+        nx, ny = (int(v) for v in rng.integers(1, 40, 2))
+        ix0 = int(rng.integers(full.ix0 - 10, full.ix0 + full.nx))
+        iy0 = int(rng.integers(full.iy0 - 10, full.iy0 + full.ny))
+        windows.append(GridWindow(ix0, iy0, nx, ny, 0.1))
+    expected = [pm.layers("evidential", w, probabilities=False) for w in windows]
+    shared = TileStore(path, cached_tiles=3)  # hits and evictions in every thread
+    failures: list[str] = []
+
+    def read(offset: int) -> None:
+        try:
+            for i in range(len(windows)):
+                j = (i + offset) % len(windows)
+                classes, instances = shared.class_layers("evidential", windows[j], group_tiles=2)
+                if not (
+                    np.array_equal(classes, expected[j].classes)
+                    and np.array_equal(instances, expected[j].instances)
+                ):
+                    failures.append(f"window {j}")
+        except Exception as exc:  # reported below with the thread's window
+            failures.append(repr(exc))
+
+    threads = [threading.Thread(target=read, args=(k * 5,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert failures == []
+    assert len(shared._class_cache) <= 3
+
+
 def test_class_layers_refuse_values_a_map_refuses(tmp_path):
     from dataclasses import replace
 

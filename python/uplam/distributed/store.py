@@ -24,6 +24,7 @@ block, so a store whose build did not finish is refused on open rather than read
 
 from __future__ import annotations
 
+import threading
 import zlib
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -462,6 +463,8 @@ class TileStore:
         self._class_cache: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = (
             OrderedDict()
         )
+        # the cache's lookups and updates take turns (threads may share a store); reads don't
+        self._cache_lock = threading.Lock()
         if not self.path.is_dir():
             raise TileStoreError(f"{self.path}: no such tile store")
         try:
@@ -707,11 +710,12 @@ class TileStore:
         w = self._check_window(window)
         picked = self.tiles_in(w)
         layers: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for idx in (int(v) for v in picked):
-            hit = self._class_cache.get((method, idx))
-            if hit is not None:
-                self._class_cache.move_to_end((method, idx))
-                layers[idx] = hit
+        with self._cache_lock:
+            for idx in (int(v) for v in picked):
+                hit = self._class_cache.get((method, idx))
+                if hit is not None:
+                    self._class_cache.move_to_end((method, idx))
+                    layers[idx] = hit
         missing = np.array([v for v in picked if int(v) not in layers], np.int64)
         fresh = {}
         for group, tile_classes, tile_instances in self._class_tiles(method, missing, group_tiles):
@@ -719,10 +723,11 @@ class TileStore:
                 # copies: a kept tile must not hold its whole group's arrays
                 fresh[idx] = (tile_classes[i].copy(), tile_instances[i].copy())
         layers.update(fresh)
-        for idx, tile_layers in fresh.items():
-            self._class_cache[(method, idx)] = tile_layers
-        while len(self._class_cache) > self._cached_tiles:
-            self._class_cache.popitem(last=False)
+        with self._cache_lock:
+            for idx, tile_layers in fresh.items():
+                self._class_cache[(method, idx)] = tile_layers
+            while len(self._class_cache) > self._cached_tiles:
+                self._class_cache.popitem(last=False)
         classes = np.full(w.shape, VOID_ID, np.uint8)
         instances = np.zeros(w.shape, np.int32)
         t = self.tile_size
