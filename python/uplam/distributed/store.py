@@ -698,6 +698,17 @@ class TileStore:
         order = np.lexsort((out["ix"], out["iy"]))
         return RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
 
+    def observed_per_row(self, *, group_tiles: int = 8) -> np.ndarray:
+        """``(num_tiles, T)`` int64: the observed cells (count > 0) of each row of each stored
+        tile, tiles in the order of :attr:`tiles` and rows by increasing ``iy``. Reads only
+        the ``counts`` array, every chunk once (``group_tiles`` x ``group_tiles`` tiles at a
+        time), each checked against its checksum and the tile's cell count."""
+        out = np.zeros((self._num_tiles, self.tile_size), np.int64)
+        for group, rel in self._groups(np.arange(self._num_tiles), group_tiles):
+            counts = self._read_group(group, rel, ("counts",))["counts"]
+            out[group] = np.count_nonzero(counts, axis=2)
+        return out
+
     def class_layers(
         self, method: str, window: GridWindow, *, group_tiles: int = 8
     ) -> tuple[np.ndarray, np.ndarray]:
