@@ -120,8 +120,8 @@ class ParticleFilter:
         if self.config.injection.enabled and not _can_sample_cells(global_map):
             raise ValueError(
                 "localization.injection: random particles are drawn from the map's cells, "
-                f"which {type(global_map).__name__} does not hold in memory; turn injection off "
-                "or load the map: SparseGlobalMap.from_panoptic_map(TileStore(path).load())"
+                f"which {type(global_map).__name__} cannot list (can_sample_cells is False); "
+                "turn injection off or use a GlobalMap, SparseGlobalMap or TileStoreGlobalMap"
             )
         self.global_map = global_map
         self.options = ScoringOptions.from_config(self.config)
@@ -398,7 +398,7 @@ class ParticleFilter:
             )
         inject = 0
         p_inject = self.injection_probability()
-        if p_inject > 0 and self._informative_cells().shape[0] > 0:
+        if p_inject > 0 and self._num_informative() > 0:
             inject = int(self.rng.binomial(total, p_inject))
         idx = resample_indices(weights, total - inject, self.config.resampling, self.rng)
         parts = self.particles[idx]
@@ -440,17 +440,39 @@ class ParticleFilter:
             lo[0] - reach, lo[1] - reach, hi[0] + reach, hi[1] + reach
         )
 
+    def _by_rank(self) -> WindowedGlobalMap | None:
+        """The map when it finds informative cells by rank (a tile store), else None."""
+        m = self.global_map
+        return m if isinstance(m, WindowedGlobalMap) and m.centers_by_rank else None
+
     def _informative_cells(self) -> np.ndarray:
         if self._informative is None:
             self._informative = self.global_map.informative_cells()
         return self._informative
 
+    def _num_informative(self) -> int:
+        m = self._by_rank()
+        if m is not None:
+            return m.num_informative_cells()
+        return int(self._informative_cells().shape[0])
+
+    def _centers_of(self, ranks: np.ndarray) -> np.ndarray:
+        m = self._by_rank()
+        if m is not None:
+            return m.informative_centers(ranks)
+        return self._informative_cells()[ranks]
+
     def _random_map_poses(self, n: int) -> np.ndarray:
-        """n poses uniform on the informative cells of the map, yaw uniform in [-pi, pi)."""
-        cells = self._informative_cells()
-        if cells.shape[0] == 0:
+        """n poses uniform on the informative cells of the map, yaw uniform in [-pi, pi).
+
+        Draws a rank among the N informative cells (sorted by (iy, ix)) per pose, then a
+        position uniform in its cell and a yaw: the map lists the centers of the drawn ranks
+        (a dense or sparse map from its list of all cells, kept by the filter; a tile store
+        from its census of observed cells per tile row)."""
+        count = self._num_informative()
+        if count == 0:
             raise ValueError("the global map has no informative cell to place particles on")
-        pick = cells[self.rng.integers(0, cells.shape[0], n)]
+        pick = self._centers_of(self.rng.integers(0, count, n))
         r = self.global_map.resolution
         xy = pick + self.rng.uniform(-0.5 * r, 0.5 * r, size=(n, 2))
         return np.column_stack([xy, self.rng.uniform(-np.pi, np.pi, n)])

@@ -79,7 +79,8 @@ def check_random_poses(
     global_map: GlobalMap | WindowedGlobalMap, config: LocalizationConfig
 ) -> None:
     """Raise ValueError when ``config`` places particles on all of the map's cells (uniform
-    start, injection) and ``global_map`` does not hold them in memory (a tile store)."""
+    start, injection) and ``global_map`` cannot list them (a windowed map whose
+    ``can_sample_cells`` is False; the maps of uplam all can)."""
     if isinstance(global_map, GlobalMap) or global_map.can_sample_cells:
         return
     wanted = [
@@ -92,10 +93,9 @@ def check_random_poses(
     ]
     if wanted:
         raise ValueError(
-            f"{', '.join(wanted)}: random poses on the map need all of its cells in memory, "
-            f"which {type(global_map).__name__} does not hold; start from a pose, or use the map "
-            "in memory: a run folder's map.npz (uplam map writes one for maps up to 2^25 "
-            "cells), or SparseGlobalMap.from_panoptic_map(TileStore(path).load())"
+            f"{', '.join(wanted)}: random poses on the map need a list of its cells, which "
+            f"{type(global_map).__name__} cannot give (can_sample_cells is False); start from "
+            "a pose, or use a GlobalMap, SparseGlobalMap or TileStoreGlobalMap"
         )
 
 

@@ -8,15 +8,27 @@ whatever the map's size; the scores equal those of the whole map. The store's
 cells are checked as :class:`~uplam.distributed.TileStore` checks them (checksums, cell
 counts); a damaged tile raises :class:`~uplam.distributed.TileStoreError` when a window first
 touches it. Needs the ``dask`` extra (zarr).
+
+Random poses on the map's cells (``localization.init_mode = "uniform"``, random-particle
+injection) come from a census of the store, made once at the first draw: the observed cells
+of every row of every stored tile (:meth:`~uplam.distributed.TileStore.observed_per_row`,
+each tile's ``counts`` chunk read and checked once), kept as (tile, row, count) segments in
+the (iy, ix) order of the map's cells. A drawn rank is found among the segments by bisection
+and its cell in the class layer of that one tile; memory follows the tiles (at most
+``T`` segments of 32 bytes per tile), not the cells. In a store every observed cell has a
+class, so the observed cells are the informative ones.
 """
 
 from __future__ import annotations
 
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
 from uplam.localization.maps import GlobalMap
 from uplam.localization.windowed_map import WindowedGlobalMap
@@ -25,17 +37,38 @@ if TYPE_CHECKING:
     from uplam.distributed.store import TileStore
 
 
+@dataclass(frozen=True, eq=False)
+class _Census:
+    """The observed cells of a store as segments of tile rows in (iy, ix) order of the cells:
+    segment s holds ranks ``ends[s] - counts[s] .. ends[s] - 1``, in row ``rows[s]`` of stored
+    tile ``tiles[s]`` (only segments with cells)."""
+
+    tiles: np.ndarray
+    rows: np.ndarray
+    counts: np.ndarray
+    ends: np.ndarray
+
+    @property
+    def total(self) -> int:
+        return int(self.ends[-1]) if self.ends.size else 0
+
+
 class TileStoreGlobalMap(WindowedGlobalMap):
     """The ``method`` layer of a tile store (an open :class:`~uplam.distributed.TileStore` or
     its path) as a global map; the extent is the store's observed bounding box.
 
     A store does not record which classes occur, so :meth:`classes_present` reports all K.
     Random poses on the map's cells (``localization.init_mode = "uniform"``, random-particle
-    injection) need every cell in memory: load the store into a
-    :class:`~uplam.localization.SparseGlobalMap` for those.
+    injection) are drawn by rank from a census of the observed cells per tile row, made once
+    (reading every tile's ``counts`` chunk) and shared by every filter in the map; each draw
+    reads the class layers of the tiles its cells lie in (through the store's tile cache).
+    The poses are those a :class:`~uplam.localization.SparseGlobalMap` of the loaded store
+    gives with the same random numbers. A uniform start still needs one dense window over all
+    particles, which for a store whose bounding box has 2^32 - 1 cells or more fails at the
+    first update (``window_covering``: the particles are spread over too large an area).
     """
 
-    can_sample_cells = False
+    centers_by_rank = True
 
     def __init__(
         self,
@@ -65,6 +98,8 @@ class TileStoreGlobalMap(WindowedGlobalMap):
         self.store = opened
         self.method = method
         self.taxonomy = opened.taxonomy
+        self._census: _Census | None = None
+        self._census_lock = threading.Lock()
 
     def __repr__(self) -> str:
         return (
@@ -76,11 +111,74 @@ class TileStoreGlobalMap(WindowedGlobalMap):
         return np.arange(self.num_classes, dtype=np.uint8)
 
     def informative_cells(self) -> np.ndarray:
-        raise ValueError(
-            f"{self.store.path}: random poses on the map (init_mode 'uniform', injection) need "
-            "all of its cells in memory; use SparseGlobalMap.from_panoptic_map("
-            "TileStore(path).load()) for them, or start from a pose"
-        )
+        """(N, 2) float64 world centers of the observed cells (meters), sorted by (iy, ix):
+        all N of them, 16 bytes per cell, read tile by tile. The particle filter does not
+        call it (it draws by rank: :meth:`informative_centers`)."""
+        return self.informative_centers(np.arange(self.num_informative_cells(), dtype=np.int64))
+
+    def num_informative_cells(self) -> int:
+        """N, the observed cells (from the census; the first call makes it)."""
+        return self._cell_census().total
+
+    def informative_centers(self, ranks: np.ndarray) -> np.ndarray:
+        """(n, 2) float64 world centers of the observed cells of ranks ``ranks`` (``0 <= rank
+        < N``, in (iy, ix) order), as the rows of :meth:`informative_cells`. Reads the class
+        layer of each tile the cells lie in (``TileStore.class_layers``, its tile cache).
+        Raises :class:`~uplam.distributed.TileStoreError` when a tile row holds fewer observed
+        cells than the census counted (the store changed since)."""
+        from uplam.distributed.store import TileStoreError
+
+        census = self._cell_census()
+        g = np.asarray(ranks, dtype=np.int64).reshape(-1)
+        if g.size and (g.min() < 0 or g.max() >= census.total):
+            raise ValueError(f"ranks: expected 0 <= rank < {census.total}")
+        seg = np.searchsorted(census.ends, g, side="right")
+        offsets = g - (census.ends[seg] - census.counts[seg])
+        tiles, rows = census.tiles[seg], census.rows[seg]
+        t = self.store.tile_size
+        coords = self.store.tiles
+        ix = np.empty(g.size, np.int64)
+        iy = np.empty(g.size, np.int64)
+        for tile in np.unique(tiles):
+            at = np.flatnonzero(tiles == tile)
+            tx, ty = (int(v) * t for v in coords[tile])
+            window = GridWindow(tx, ty, t, t, self.resolution)
+            with self._lock:  # the store's tile cache is shared with the windows
+                classes, _ = self.store.class_layers(self.method, window)
+            observed = classes != VOID_ID
+            # per row, the observed columns first, in increasing order
+            columns = np.argsort(~observed, axis=1, kind="stable")
+            r, k = rows[at], offsets[at]
+            if np.any(k >= np.count_nonzero(observed, axis=1)[r]):
+                raise TileStoreError(
+                    f"{self.store.path}: tile ({tx // t}, {ty // t}) has fewer observed cells "
+                    "than its census counted; the store changed since it was opened"
+                )
+            ix[at] = tx + columns[r, k]
+            iy[at] = ty + r
+        res = self.resolution
+        return np.column_stack([(ix + 0.5) * res, (iy + 0.5) * res])
+
+    def _cell_census(self) -> _Census:
+        """The census of observed cells per tile row (made once, by one thread)."""
+        with self._census_lock:
+            if self._census is None:
+                self._census = self._make_census()
+            return self._census
+
+    def _make_census(self) -> _Census:
+        per_row = self.store.observed_per_row()  # (num_tiles, T), tiles sorted by (ty, tx)
+        n, t = per_row.shape
+        ty = self.store.tiles[:, 1]
+        tile = np.repeat(np.arange(n, dtype=np.int64), t)
+        row = np.tile(np.arange(t, dtype=np.int64), n)
+        # cells in (iy, ix) order: by tile row ty, then row r, then tile (tx order = index)
+        order = np.lexsort((tile, row, ty[tile]))
+        tile, row = tile[order], row[order]
+        counts = per_row.reshape(-1)[order]
+        keep = counts > 0
+        tile, row, counts = tile[keep], row[keep], counts[keep]
+        return _Census(tile, row, counts, np.cumsum(counts))
 
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
         window = GridWindow(x0, y0, x1 - x0 + 1, y1 - y0 + 1, self.resolution)

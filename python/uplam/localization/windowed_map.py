@@ -45,8 +45,13 @@ class WindowedGlobalMap(ABC):
     window; cached_windows: how many windows are kept.
     """
 
-    #: Whether :meth:`informative_cells` can list every cell (random poses on the map).
+    #: Whether the map can place random poses on its informative cells (uniform start,
+    #: random-particle injection): through :meth:`informative_cells`, or by rank.
     can_sample_cells = True
+    #: Whether :meth:`informative_centers` finds cells by rank without listing them all: the
+    #: particle filter then asks the map at each draw (:meth:`num_informative_cells`,
+    #: :meth:`informative_centers`) instead of keeping :meth:`informative_cells`.
+    centers_by_rank = False
 
     def __init__(
         self,
@@ -88,6 +93,16 @@ class WindowedGlobalMap(ABC):
     def informative_cells(self) -> np.ndarray:
         """(N, 2) float64 world centers of the cells with a class (meters), sorted by (iy, ix)
         as :meth:`GlobalMap.informative_cells`."""
+
+    def num_informative_cells(self) -> int:
+        """N, the cells with a class (here: the rows of :meth:`informative_cells`)."""
+        return int(self.informative_cells().shape[0])
+
+    def informative_centers(self, ranks: np.ndarray) -> np.ndarray:
+        """(n, 2) float64 world centers of the informative cells of ranks ``ranks``
+        (``0 <= rank < N``) in the (iy, ix) order of :meth:`informative_cells` (here: its
+        rows)."""
+        return self.informative_cells()[np.asarray(ranks, dtype=np.int64)]
 
     @abstractmethod
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
