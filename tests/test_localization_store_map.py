@@ -373,11 +373,13 @@ def test_a_census_the_store_no_longer_matches_is_refused(random_store):
     stored = TileStoreGlobalMap(store)
     census = stored._cell_census()
     # as if a tile row had lost a cell after the census: its last rank points past the row
-    counts = census.counts.copy()
-    counts[3] += 1
-    stored._census = replace(census, counts=counts, ends=np.cumsum(counts))
+    ends = census.ends.copy()
+    ends[3:] += 1
+    stored._census = replace(census, ends=ends)
+    for rank in (ends[3] - 2, ends[4] - 1):  # the row's last cell, the next row's
+        stored.informative_centers(np.array([rank]))
     with pytest.raises(TileStoreError, match="fewer observed cells than its census"):
-        stored.informative_centers(np.array([int(np.cumsum(counts)[3]) - 1]))
+        stored.informative_centers(np.array([ends[3] - 1]))
 
 
 def test_a_uniform_start_over_too_large_a_store_fails_at_the_first_update(tmp_path):

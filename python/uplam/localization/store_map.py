@@ -15,7 +15,7 @@ of every row of every stored tile (:meth:`~uplam.distributed.TileStore.observed_
 each tile's ``counts`` chunk read and checked once), kept as (tile, row, count) segments in
 the (iy, ix) order of the map's cells. A drawn rank is found among the segments by bisection
 and its cell in the class layer of that one tile; memory follows the tiles (at most
-``T`` segments of 32 bytes per tile), not the cells. In a store every observed cell has a
+``T`` segments of 16 bytes per tile), not the cells. In a store every observed cell has a
 class, so the observed cells are the informative ones.
 """
 
@@ -40,13 +40,12 @@ if TYPE_CHECKING:
 @dataclass(frozen=True, eq=False)
 class _Census:
     """The observed cells of a store as segments of tile rows in (iy, ix) order of the cells:
-    segment s holds ranks ``ends[s] - counts[s] .. ends[s] - 1``, in row ``rows[s]`` of stored
-    tile ``tiles[s]`` (only segments with cells)."""
+    segment s holds ranks ``ends[s - 1] .. ends[s] - 1`` (from 0 for s = 0), in row ``rows[s]``
+    of stored tile ``tiles[s]``; only segments with cells, 16 bytes each."""
 
-    tiles: np.ndarray
-    rows: np.ndarray
-    counts: np.ndarray
-    ends: np.ndarray
+    tiles: np.ndarray  # (S,) int32
+    rows: np.ndarray  # (S,) int32
+    ends: np.ndarray  # (S,) int64
 
     @property
     def total(self) -> int:
@@ -133,7 +132,7 @@ class TileStoreGlobalMap(WindowedGlobalMap):
         if g.size and (g.min() < 0 or g.max() >= census.total):
             raise ValueError(f"ranks: expected 0 <= rank < {census.total}")
         seg = np.searchsorted(census.ends, g, side="right")
-        offsets = g - (census.ends[seg] - census.counts[seg])
+        offsets = g - np.where(seg > 0, census.ends[seg - 1], 0)
         tiles, rows = census.tiles[seg], census.rows[seg]
         t = self.store.tile_size
         coords = self.store.tiles
@@ -177,8 +176,9 @@ class TileStoreGlobalMap(WindowedGlobalMap):
         tile, row = tile[order], row[order]
         counts = per_row.reshape(-1)[order]
         keep = counts > 0
-        tile, row, counts = tile[keep], row[keep], counts[keep]
-        return _Census(tile, row, counts, np.cumsum(counts))
+        return _Census(
+            tile[keep].astype(np.int32), row[keep].astype(np.int32), np.cumsum(counts[keep])
+        )
 
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
         window = GridWindow(x0, y0, x1 - x0 + 1, y1 - y0 + 1, self.resolution)
