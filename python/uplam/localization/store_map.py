@@ -142,8 +142,7 @@ class TileStoreGlobalMap(WindowedGlobalMap):
             at = np.flatnonzero(tiles == tile)
             tx, ty = (int(v) * t for v in coords[tile])
             window = GridWindow(tx, ty, t, t, self.resolution)
-            with self._lock:  # the store's tile cache is shared with the windows
-                classes, _ = self.store.class_layers(self.method, window)
+            classes, _ = self.store.class_layers(self.method, window)
             observed = classes != VOID_ID
             # per row, the observed columns first, in increasing order
             columns = np.argsort(~observed, axis=1, kind="stable")
