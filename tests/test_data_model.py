@@ -66,8 +66,13 @@ def test_projection_of_point_ahead():
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 300), columns=st.sampled_from([3, 4]))
-def test_projection_matches_the_matrix_product_reference(seed, n, columns):
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(0, 300),
+    columns=st.sampled_from([3, 4]),
+    dtype=st.sampled_from([np.float32, np.float64, np.int16]),
+)
+def test_projection_matches_the_matrix_product_reference(seed, n, columns, dtype):
     rng = np.random.default_rng(seed)
     rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     if np.linalg.det(rot) < 0:
@@ -76,14 +81,29 @@ def test_projection_matches_the_matrix_product_reference(seed, n, columns):
     T[:3, :3], T[:3, 3] = rot, rng.normal(0, 2, 3)
     K = np.array([[rng.uniform(100, 900), 0, 320], [0, rng.uniform(100, 900), 96], [0, 0, 1.0]])
     cam = CameraCalibration("c", K, 640, 192, T)
-    pts = rng.normal(0, 20, (n, columns)).astype(np.float32)
-    uv, depth = cam.project(pts)
+    pts = rng.normal(0, 20, (n, columns)).astype(dtype)
+    uv, depth = cam.project(pts[:, ::-1][:, ::-1])  # a strided view, copied on the way
     # plain NumPy: K (R p + t), then the perspective division
     pix = (pts[:, :3].astype(np.float64) @ rot.T + T[:3, 3]) @ K.T
     ahead = pix[:, 2] > 0.1  # near 0 the depth's rounding would dominate uv
     np.testing.assert_allclose(depth, pix[:, 2], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(uv[ahead], pix[ahead, :2] / pix[ahead, 2:], rtol=1e-9, atol=1e-9)
     assert np.all(np.isnan(uv[depth <= 0]))
+    assert uv.shape == (n, 2) and depth.shape == (n,) and uv.dtype == depth.dtype == np.float64
+
+
+def test_projection_kernel_checks_its_arguments():
+    from uplam import _core
+
+    K = np.eye(3)
+    with pytest.raises(_core.ShapeError, match="points"):
+        _core.project_points(np.zeros((4, 2), np.float32), np.eye(4), K)
+    with pytest.raises(_core.ShapeError, match="points: expected a C-contiguous"):
+        _core.project_points(np.zeros((4, 6), np.float32)[:, ::2], np.eye(4), K)
+    with pytest.raises(_core.ShapeError, match="intrinsics"):
+        _core.project_points(np.zeros((4, 3)), np.eye(4), np.eye(2))
+    with pytest.raises(ValueError, match="T_cam_lidar: the 3x3 block is not a rotation"):
+        _core.project_points(np.zeros((4, 3)), np.diag([2.0, 1, 1, 1]), K)
 
 
 def test_calibration_round_trip_and_validation():

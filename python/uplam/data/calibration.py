@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from uplam import _core
 from uplam._validation import as_array, as_pose, readonly
 
 
@@ -50,17 +51,11 @@ class CameraCalibration:
         pts = np.asarray(points_lidar)
         if pts.ndim != 2 or pts.shape[1] < 3:
             raise ValueError(f"points_lidar: expected shape (N, 3+), got {pts.shape}")
-        xyz = pts[:, :3].astype(np.float64, copy=False)
-        # einsum, not matmul: numpy hands an (N, 3) @ (3, 3) product to its BLAS, whose
-        # threads then spin beside the Rust pool's for a while; on a 2-core machine map
-        # building took 3-4 times as long (docs/mapping.md, Performance)
-        cam = np.einsum("nj,ij->ni", xyz, self.T_cam_lidar[:3, :3]) + self.T_cam_lidar[:3, 3]
-        pix = np.einsum("nj,ij->ni", cam, self.intrinsics)
-        depth = pix[:, 2].copy()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = pix[:, :2] / depth[:, None]
-        uv[depth <= 0] = np.nan
-        return uv, depth
+        if pts.dtype not in (np.float32, np.float64):
+            pts = pts.astype(np.float64)
+        # Rust, in parallel, without BLAS: numpy gave the (N, 3) @ (3, 3) products to OpenBLAS,
+        # whose threads then spun beside the Rust pool (docs/mapping.md)
+        return _core.project_points(np.ascontiguousarray(pts), self.T_cam_lidar, self.intrinsics)
 
     def to_dict(self) -> dict[str, Any]:
         return {

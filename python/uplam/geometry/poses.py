@@ -84,5 +84,6 @@ def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
         raise ValueError(f"pose: expected shape (4, 4), got {p.shape}")
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points: expected shape (N, 3+), got {pts.shape}")
-    # einsum, not matmul: see CameraCalibration.project (BLAS threads beside the Rust pool)
+    # einsum, not matmul: numpy gives (N, 3) @ (3, 3) to BLAS, whose threads then spin beside
+    # the Rust pool (docs/mapping.md)
     return np.einsum("nj,ij->ni", pts[:, :3].astype(np.float64, copy=False), p[:3, :3]) + p[:3, 3]

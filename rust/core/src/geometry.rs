@@ -164,6 +164,71 @@ pub fn cell_indices(points: &[f64], resolution: f64, out: &mut [i64]) -> Result<
     }
 }
 
+/// Camera projection of LiDAR points: `pix = K (R p + t)`, `depth = pix_z`, pixel
+/// `(pix_x / depth, pix_y / depth)`; NaN pixels where `depth <= 0`.
+///
+/// `points`: flat `(N, C)` row-major, `C >= 3` (columns past z ignored), any float type;
+/// `rotation` / `translation`: camera <- lidar (row-major 3 x 3, meters); `intrinsics`: K
+/// row-major. Sums run left to right without fused multiply-adds (the same bits on every
+/// CPU). Writes `uv` (N, 2) and `depth` (N,).
+pub fn project_points<T: Copy + Into<f64> + Sync>(
+    points: &[T],
+    columns: usize,
+    rotation: &[f64; 9],
+    translation: &[f64; 3],
+    intrinsics: &[f64; 9],
+    uv: &mut [f64],
+    depth: &mut [f64],
+) -> Result<()> {
+    if columns < 3 || !points.len().is_multiple_of(columns) {
+        return Err(CoreError::shape(
+            "points",
+            "(N, C) with C >= 3",
+            format!("flat length {} with {columns} columns", points.len()),
+        ));
+    }
+    let n = points.len() / columns;
+    if uv.len() != 2 * n || depth.len() != n {
+        return Err(CoreError::shape(
+            "uv / depth",
+            format!("({n}, 2) and ({n},)"),
+            format!("flat lengths {} and {}", uv.len(), depth.len()),
+        ));
+    }
+    let (r, t, k) = (rotation, translation, intrinsics);
+    let apply = |((p, px), d): ((&[T], &mut [f64]), &mut f64)| {
+        let (x, y, z) = (p[0].into(), p[1].into(), p[2].into());
+        let c0 = r[0] * x + r[1] * y + r[2] * z + t[0];
+        let c1 = r[3] * x + r[4] * y + r[5] * z + t[1];
+        let c2 = r[6] * x + r[7] * y + r[8] * z + t[2];
+        let u = k[0] * c0 + k[1] * c1 + k[2] * c2;
+        let v = k[3] * c0 + k[4] * c1 + k[5] * c2;
+        let w = k[6] * c0 + k[7] * c1 + k[8] * c2;
+        *d = w;
+        if w <= 0.0 {
+            px[0] = f64::NAN;
+            px[1] = f64::NAN;
+        } else {
+            px[0] = u / w;
+            px[1] = v / w;
+        }
+    };
+    if n >= PARALLEL_MIN_POINTS {
+        points
+            .par_chunks_exact(columns)
+            .zip(uv.par_chunks_exact_mut(2))
+            .zip(depth.par_iter_mut())
+            .for_each(apply);
+    } else {
+        points
+            .chunks_exact(columns)
+            .zip(uv.chunks_exact_mut(2))
+            .zip(depth.iter_mut())
+            .for_each(apply);
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -221,5 +286,20 @@ mod tests {
             prop_assert!(i * res <= c + 1e-9 * c.abs().max(1.0));
             prop_assert!(c < (i + 1.0) * res + 1e-9 * c.abs().max(1.0));
         }
+    }
+
+    #[test]
+    fn projection_divides_by_depth_and_marks_points_behind() {
+        let r = [0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0]; // lidar x forward -> camera z
+        let k = [100.0, 0.0, 50.0, 0.0, 100.0, 20.0, 0.0, 0.0, 1.0];
+        let pts = [5.0f32, 1.0, 0.5, 9.0, -5.0, 0.0, 0.0, 0.0];
+        let (mut uv, mut depth) = ([0.0; 4], [0.0; 2]);
+        project_points(&pts, 4, &r, &[0.0, 0.0, 0.0], &k, &mut uv, &mut depth).unwrap();
+        assert_eq!(depth, [5.0, -5.0]);
+        assert!((uv[0] - (50.0 - 100.0 * 1.0 / 5.0)).abs() < 1e-12);
+        assert!((uv[1] - (20.0 - 100.0 * 0.5 / 5.0)).abs() < 1e-12);
+        assert!(uv[2].is_nan() && uv[3].is_nan());
+        assert!(project_points(&pts, 2, &r, &[0.0; 3], &k, &mut uv, &mut depth).is_err());
+        assert!(project_points(&pts[..7], 4, &r, &[0.0; 3], &k, &mut uv, &mut depth).is_err());
     }
 }
