@@ -394,9 +394,10 @@ impl<'a> TilePoints<'a> {
         }
     }
 
-    /// Fill `idx` with the next points; returns how many (0 at the end).
+    /// Fill `idx` with the next points and prefetch their cells in `locals`; returns how
+    /// many (0 at the end).
     #[inline]
-    fn fill(&mut self, idx: &mut [u32; BATCH]) -> usize {
+    fn fill(&mut self, idx: &mut [u32; BATCH], locals: &[u32]) -> usize {
         let mut len = 0;
         while len < BATCH {
             if self.next == self.end {
@@ -410,6 +411,11 @@ impl<'a> TilePoints<'a> {
                 continue;
             }
             let take = ((self.end - self.next) as usize).min(BATCH - len);
+            // points out of order make runs of one: their cells are then scattered over
+            // `locals`, which `resolve` reads next
+            if let Some(cells) = locals.get(self.next as usize..self.next as usize + take) {
+                prefetch(cells);
+            }
             for (d, i) in idx[len..len + take].iter_mut().zip(self.next..) {
                 *d = i;
             }
@@ -646,14 +652,14 @@ fn integrate_tile_with<S: RecordShape>(
         next,
         old_alpha,
     } = scratch;
-    cur.len = points.fill(&mut cur.idx);
+    cur.len = points.fill(&mut cur.idx, frame.locals);
     for j in 0..cur.len {
         resolve(tile, shape, cur, j, frame, &mut stats);
     }
     contributions(cur, k, frame);
     // batches are full but the last, so cur.len >= next.len
     while cur.len > 0 {
-        next.len = points.fill(&mut next.idx);
+        next.len = points.fill(&mut next.idx, frame.locals);
         for j in 0..cur.len {
             if j < next.len {
                 resolve(tile, shape, next, j, frame, &mut stats);
@@ -677,7 +683,7 @@ mod tests {
         let mut idx = [0u32; BATCH];
         let mut all = Vec::new();
         loop {
-            let n = pts.fill(&mut idx);
+            let n = pts.fill(&mut idx, &[]);
             if n == 0 {
                 break;
             }
