@@ -216,3 +216,17 @@ def assert_same_map(reference, got, same_ids=False):
         np.testing.assert_allclose(lb.uncertainty, la.uncertainty, atol=1e-6, rtol=0)
         np.testing.assert_array_equal(lb.classes, la.classes)
         np.testing.assert_array_equal(lb.counts, la.counts)
+
+
+def sign_landmarks(ids):
+    """A landmark table of signs (class 2) with these ids, one point and observation each."""
+    from uplam.mapping.landmarks import LandmarkData
+
+    n = len(ids)
+    return LandmarkData(
+        ids=np.asarray(ids, np.int64),
+        class_ids=np.full(n, 2, np.uint8),
+        point_sums=np.ones((n, 3)),
+        num_points=np.ones(n, np.int64),
+        observations=np.ones(n, np.int64),
+    )

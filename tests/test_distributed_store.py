@@ -11,7 +11,12 @@ import pytest
 
 zarr = pytest.importorskip("zarr")
 
-from distributed_helpers import FleetDriveLoader, make_drive, reference_map  # noqa: E402
+from distributed_helpers import (  # noqa: E402
+    FleetDriveLoader,
+    make_drive,
+    reference_map,
+    sign_landmarks,
+)
 from uplam.config import UplamConfig  # noqa: E402
 from uplam.distributed import TileStore, TileStoreError, write_map  # noqa: E402
 from uplam.distributed.store import CELL_ARRAYS  # noqa: E402
@@ -241,19 +246,6 @@ def _random_raw(rng, k: int = 4):
     )
 
 
-def _landmarks(ids):
-    from uplam.mapping.landmarks import LandmarkData
-
-    n = len(ids)
-    return LandmarkData(
-        ids=np.asarray(ids, np.int64),
-        class_ids=np.full(n, 2, np.uint8),
-        point_sums=np.ones((n, 3)),
-        num_points=np.ones(n, np.int64),
-        observations=np.ones(n, np.int64),
-    )
-
-
 def _write_raw(raw, path, tile_size: int = 8):
     """A store of ``raw`` as it is, unchecked (``write_map`` needs a valid map)."""
     from uplam.classes import PAPER_TAXONOMY
@@ -276,7 +268,7 @@ def _write_raw(raw, path, tile_size: int = 8):
         )
         for b in range(blocks.shape[0])
     ]
-    return finalize_store(target, stats, _landmarks([1, 2, 3]))
+    return finalize_store(target, stats, sign_landmarks([1, 2, 3]))
 
 
 def test_class_layers_equal_the_maps_classes_with_ties(tmp_path):
@@ -285,7 +277,7 @@ def test_class_layers_equal_the_maps_classes_with_ties(tmp_path):
 
     rng = np.random.default_rng(7)
     raw = _random_raw(rng)
-    pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, 8, _landmarks([1, 2, 3]))
+    pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, 8, sign_landmarks([1, 2, 3]))
     path = write_map(pm, tmp_path / "random.zarr", block_tiles=2).path
     # read through zarr (the path for chunks this module does not decode), and with a cache
     # of a few tiles (hits and evictions): the same layers
@@ -319,7 +311,9 @@ def test_threads_sharing_a_store_read_the_same_layers(tmp_path):
     from uplam.mapping import PanopticMap
 
     rng = np.random.default_rng(8)
-    pm = PanopticMap.from_raw_cells(_random_raw(rng), PAPER_TAXONOMY, 0.1, 8, _landmarks([1, 2, 3]))
+    pm = PanopticMap.from_raw_cells(
+        _random_raw(rng), PAPER_TAXONOMY, 0.1, 8, sign_landmarks([1, 2, 3])
+    )
     path = write_map(pm, tmp_path / "shared.zarr", block_tiles=2).path
     full = pm.window()
     windows = []

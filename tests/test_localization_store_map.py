@@ -12,7 +12,13 @@ from typer.testing import CliRunner
 
 zarr = pytest.importorskip("zarr")
 
-from distributed_helpers import LOADER, FleetDriveLoader, make_drive, reference_map  # noqa: E402
+from distributed_helpers import (  # noqa: E402
+    LOADER,
+    FleetDriveLoader,
+    make_drive,
+    reference_map,
+    sign_landmarks,
+)
 from uplam.classes import VOID_ID  # noqa: E402
 from uplam.cli import app  # noqa: E402
 from uplam.config import UplamConfig  # noqa: E402
@@ -199,19 +205,6 @@ def test_class_layers_read_only_what_the_class_needs(mapped, tmp_path):
 
 
 # random poses on the map's cells (uniform start, injection) -----------------------------------
-def _landmarks(ids):
-    from uplam.mapping.landmarks import LandmarkData
-
-    n = len(ids)
-    return LandmarkData(
-        ids=np.asarray(ids, np.int64),
-        class_ids=np.full(n, 2, np.uint8),
-        point_sums=np.ones((n, 3)),
-        num_points=np.ones(n, np.int64),
-        observations=np.ones(n, np.int64),
-    )
-
-
 def _random_store_map(seed: int, tile_size: int = 24):
     """A random map of irregular observed cells over about 7 x 5 tiles of ``tile_size`` cells
     around the origin (negative coordinates too), two tiles left unobserved, the density
@@ -245,7 +238,9 @@ def _random_store_map(seed: int, tile_size: int = 24):
         latest_timestamp=rng.choice([0.0, 1.5, 3.0], m),
         instances=np.where(rng.random(m) < 0.2, rng.integers(1, 4, m), 0).astype(np.int32),
     )
-    return PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, tile_size, _landmarks([1, 2, 3]))
+    return PanopticMap.from_raw_cells(
+        raw, PAPER_TAXONOMY, 0.1, tile_size, sign_landmarks([1, 2, 3])
+    )
 
 
 @pytest.fixture(scope="module")
@@ -401,7 +396,7 @@ def test_a_uniform_start_over_too_large_a_store_fails_at_the_first_update(tmp_pa
         latest_timestamp=np.zeros(2),
         instances=np.zeros(2, np.int32),
     )
-    pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, 32, _landmarks([]))
+    pm = PanopticMap.from_raw_cells(raw, PAPER_TAXONOMY, 0.1, 32, sign_landmarks([]))
     store = write_map(pm, tmp_path / "far.zarr")
     pf = ParticleFilter(TileStoreGlobalMap(store), CFG.localization, rng=0)
     pf.initialize_uniform(num_particles=50)
