@@ -205,10 +205,10 @@ def test_class_layers_read_only_what_the_class_needs(mapped, tmp_path):
 
 
 # random poses on the map's cells (uniform start, injection) -----------------------------------
-def _random_store_map(seed: int, tile_size: int = 24):
+def _random_store_map(seed: int, tile_size: int = 24, shift: tuple[int, int] = (0, 0)):
     """A random map of irregular observed cells over about 7 x 5 tiles of ``tile_size`` cells
     around the origin (negative coordinates too), two tiles left unobserved, the density
-    varying by row and column; with random class sums."""
+    varying by row and column; with random class sums; every cell moved by ``shift`` cells."""
     from uplam.classes import PAPER_TAXONOMY
     from uplam.mapping import PanopticMap
     from uplam.mapping.panoptic_map import RawCells
@@ -222,7 +222,7 @@ def _random_store_map(seed: int, tile_size: int = 24):
         r0, c0 = ty * tile_size - iy0, tx * tile_size - ix0
         observed[max(r0, 0) : r0 + tile_size, max(c0, 0) : c0 + tile_size] = False
     rows, cols = np.nonzero(observed)
-    ix, iy = cols.astype(np.int64) + ix0, rows.astype(np.int64) + iy0
+    ix, iy = cols.astype(np.int64) + ix0 + shift[0], rows.astype(np.int64) + iy0 + shift[1]
     m, k = ix.size, 4
     n = rng.integers(1, 4, m).astype(np.uint32)
     unit = np.uint64(1 << EVIDENCE_FRAC_BITS)
@@ -267,7 +267,7 @@ def test_store_census_counts_the_observed_cells_per_tile_row(random_store):
     pm, store = random_store
     per_row = store.observed_per_row(group_tiles=3)
     t = store.tile_size
-    assert per_row.shape == (store.num_tiles, t) and per_row.dtype == np.int64
+    assert per_row.shape == (store.num_tiles, t) and per_row.dtype == np.int32
     raw = pm.raw_cells()
     tiles = store.tiles
     expect = np.zeros_like(per_row)
@@ -301,8 +301,23 @@ def test_store_lists_the_cells_and_centers_of_the_map_in_memory(random_store):
             assert got.shape == (ranks.size, 2)
             np.testing.assert_array_equal(got, cells[ranks])
             np.testing.assert_array_equal(in_memory.informative_centers(ranks), cells[ranks])
-        with pytest.raises(ValueError, match="ranks"):
-            from_store.informative_centers(np.array([n]))
+        for bad in ([n], [-1], np.array([2**64 - 1], np.uint64), [1.0], ["3"], [[0, 1]]):
+            with pytest.raises(ValueError, match="ranks: expected"):
+                from_store.informative_centers(bad)
+            with pytest.raises(ValueError, match="ranks: expected"):
+                in_memory.informative_centers(bad)
+
+
+@pytest.mark.parametrize("shift", [(3 << 31, -(1 << 31) - 17), (-(1 << 33) + 5, 5 << 31)])
+def test_store_centers_far_from_the_origin(tmp_path, shift):
+    # the census keeps rows as int32: iy = ty + row wrapped beyond 2^31 cells before the fix
+    pm = _random_store_map(5, tile_size=16, shift=shift)
+    store = write_map(pm, tmp_path / "far.zarr", block_tiles=2)
+    from_store = TileStoreGlobalMap(store)
+    cells = SparseGlobalMap.from_panoptic_map(TileStore(store.path).load()).informative_cells()
+    np.testing.assert_array_equal(from_store.informative_cells(), cells)
+    ranks = np.random.default_rng(1).integers(0, cells.shape[0], 200)
+    np.testing.assert_array_equal(from_store.informative_centers(ranks), cells[ranks])
 
 
 def test_filter_with_random_poses_in_a_store_equals_the_map_in_memory(random_store):

@@ -699,11 +699,11 @@ class TileStore:
         return RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
 
     def observed_per_row(self, *, group_tiles: int = 8) -> np.ndarray:
-        """``(num_tiles, T)`` int64: the observed cells (count > 0) of each row of each stored
+        """``(num_tiles, T)`` int32: the observed cells (count > 0) of each row of each stored
         tile, tiles in the order of :attr:`tiles` and rows by increasing ``iy``. Reads only
         the ``counts`` array, every chunk once (``group_tiles`` x ``group_tiles`` tiles at a
         time), each checked against its checksum and the tile's cell count."""
-        out = np.zeros((self._num_tiles, self.tile_size), np.int64)
+        out = np.zeros((self._num_tiles, self.tile_size), np.int32)
         for group, rel in self._groups(np.arange(self._num_tiles), group_tiles):
             counts = self._read_group(group, rel, ("counts",))["counts"]
             out[group] = np.count_nonzero(counts, axis=2)

@@ -31,7 +31,7 @@ import numpy as np
 from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
 from uplam.localization.maps import GlobalMap
-from uplam.localization.windowed_map import WindowedGlobalMap
+from uplam.localization.windowed_map import WindowedGlobalMap, checked_ranks
 
 if TYPE_CHECKING:
     from uplam.distributed.store import TileStore
@@ -62,9 +62,10 @@ class TileStoreGlobalMap(WindowedGlobalMap):
     (reading every tile's ``counts`` chunk) and shared by every filter in the map; each draw
     reads the class layers of the tiles its cells lie in (through the store's tile cache).
     The poses are those a :class:`~uplam.localization.SparseGlobalMap` of the loaded store
-    gives with the same random numbers. A uniform start still needs one dense window over all
-    particles, which for a store whose bounding box has 2^32 - 1 cells or more fails at the
-    first update (``window_covering``: the particles are spread over too large an area).
+    gives with the same random numbers. A uniform start still needs one dense window over the
+    box of all particles: where the drawn particles span 2^32 - 1 cells or more (likely when
+    the map's cells spread over a box that large), the first update fails
+    (``window_covering``: the particles are spread over too large an area).
     """
 
     centers_by_rank = True
@@ -128,9 +129,7 @@ class TileStoreGlobalMap(WindowedGlobalMap):
         from uplam.distributed.store import TileStoreError
 
         census = self._cell_census()
-        g = np.asarray(ranks, dtype=np.int64).reshape(-1)
-        if g.size and (g.min() < 0 or g.max() >= census.total):
-            raise ValueError(f"ranks: expected 0 <= rank < {census.total}")
+        g = checked_ranks(ranks, census.total)
         seg = np.searchsorted(census.ends, g, side="right")
         offsets = g - np.where(seg > 0, census.ends[seg - 1], 0)
         tiles, rows = census.tiles[seg], census.rows[seg]
@@ -152,8 +151,9 @@ class TileStoreGlobalMap(WindowedGlobalMap):
                     f"{self.store.path}: tile ({tx // t}, {ty // t}) has fewer observed cells "
                     "than its census counted; the store changed since it was opened"
                 )
-            ix[at] = tx + columns[r, k]
-            iy[at] = ty + r
+            # int64 before the sum: ty + an int32 row stays int32 (and wraps beyond 2^31 cells)
+            ix[at] = tx + columns[r, k].astype(np.int64)
+            iy[at] = ty + r.astype(np.int64)
         res = self.resolution
         return np.column_stack([(ix + 0.5) * res, (iy + 0.5) * res])
 
@@ -166,17 +166,24 @@ class TileStoreGlobalMap(WindowedGlobalMap):
 
     def _make_census(self) -> _Census:
         per_row = self.store.observed_per_row()  # (num_tiles, T), tiles sorted by (ty, tx)
-        n, t = per_row.shape
         ty = self.store.tiles[:, 1]
-        tile = np.repeat(np.arange(n, dtype=np.int64), t)
-        row = np.tile(np.arange(t, dtype=np.int64), n)
-        # cells in (iy, ix) order: by tile row ty, then row r, then tile (tx order = index)
-        order = np.lexsort((tile, row, ty[tile]))
-        tile, row = tile[order], row[order]
-        counts = per_row.reshape(-1)[order]
-        keep = counts > 0
+        # cells in (iy, ix) order: by tile row ty, then row r, then tile (tx order = index);
+        # one band of tiles of equal ty at a time, only the rows that hold cells
+        starts = np.flatnonzero(np.r_[True, ty[1:] != ty[:-1]]) if ty.size else ty
+        ends = np.r_[starts[1:], ty.size]
+        tiles, rows, counts = [], [], []
+        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+            band = per_row[a:b].T  # (T, tiles of the band): row-major = (row, tile) order
+            r, k = np.nonzero(band)
+            tiles.append((k + a).astype(np.int32))
+            rows.append(r.astype(np.int32))
+            counts.append(band[r, k])
+        if not tiles:
+            return _Census(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.int64))
         return _Census(
-            tile[keep].astype(np.int32), row[keep].astype(np.int32), np.cumsum(counts[keep])
+            np.concatenate(tiles),
+            np.concatenate(rows),
+            np.cumsum(np.concatenate(counts), dtype=np.int64),
         )
 
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:

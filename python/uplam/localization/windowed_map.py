@@ -37,6 +37,22 @@ MAX_WINDOW_CELLS = (1 << 32) - 2
 _MAX_MARGIN_CELLS = float(1 << 40)
 
 
+def checked_ranks(ranks: object, count: int) -> np.ndarray:
+    """``ranks`` as a 1-D int64 array of ranks ``0 <= rank < count`` (a scalar gives one);
+    ValueError for other shapes, non-integers (floats, bools, text) or ranks out of range."""
+    arr = np.asarray(ranks)
+    if arr.ndim > 1:
+        raise ValueError(f"ranks: expected a 1-D array of integers, got shape {arr.shape}")
+    if arr.size == 0:
+        return np.zeros(0, np.int64)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"ranks: expected integers, got {arr.dtype} values")
+    low, high = int(arr.min()), int(arr.max())
+    if low < 0 or high >= count:
+        raise ValueError(f"ranks: expected 0 <= rank < {count}, got {low}..{high}")
+    return arr.astype(np.int64).reshape(-1)
+
+
 class WindowedGlobalMap(ABC):
     """A global map scored through cached dense windows (see the module docstring).
 
@@ -99,10 +115,11 @@ class WindowedGlobalMap(ABC):
         return int(self.informative_cells().shape[0])
 
     def informative_centers(self, ranks: np.ndarray) -> np.ndarray:
-        """(n, 2) float64 world centers of the informative cells of ranks ``ranks``
-        (``0 <= rank < N``) in the (iy, ix) order of :meth:`informative_cells` (here: its
-        rows)."""
-        return self.informative_cells()[np.asarray(ranks, dtype=np.int64)]
+        """(n, 2) float64 world centers of the informative cells of ranks ``ranks`` (n
+        integers ``0 <= rank < N``, a 1-D array or a scalar) in the (iy, ix) order of
+        :meth:`informative_cells` (here: its rows)."""
+        cells = self.informative_cells()
+        return cells[checked_ranks(ranks, cells.shape[0])]
 
     @abstractmethod
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
