@@ -78,8 +78,18 @@ def test_frame_indices_are_integers_as_for_a_list():
 
 
 def test_every_public_name_resolves():
+    import importlib.util
+
+    missing = {m for m in ("torch", "zarr", "distributed") if importlib.util.find_spec(m) is None}
     for name in uplam.__all__:
-        assert getattr(uplam, name) is not None, name
+        try:
+            value = getattr(uplam, name)
+        except ModuleNotFoundError as exc:
+            # a name of an extra that is not installed says which extra (tested below)
+            if missing and "needs the" in str(exc) and "extra" in str(exc):
+                continue
+            raise
+        assert value is not None, name
 
 
 def test_a_name_of_a_missing_extra_says_which_extra(monkeypatch):

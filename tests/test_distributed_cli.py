@@ -142,6 +142,7 @@ def test_single_drive_path_is_unchanged(drives, tmp_path):
 def test_errors(drives, tmp_path, extra, match):
     if "--scheduler" in extra:
         pytest.importorskip("distributed")
+        pytest.importorskip("zarr")  # a run on a scheduler writes a tile store
     args = ["map", *map(str, drives), "--out", str(tmp_path / "o"), *extra]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2, result.output
@@ -219,6 +220,7 @@ def test_a_drive_with_other_classes_is_refused(drives, tmp_path, monkeypatch):
 
 def test_the_run_folders_own_store_is_replaced_on_a_rerun(drives, tmp_path):
     pytest.importorskip("distributed")
+    pytest.importorskip("zarr")
     a, b = drives
     args = ["map", str(a), str(b), "--out", str(tmp_path / "o"), "--scheduler", "local"]
     args += ["--workers", "1", "--no-progress"]
@@ -241,3 +243,17 @@ def test_an_in_process_rerun_removes_the_folders_old_store(drives, tmp_path):
     assert rerun.exit_code == 0, rerun.output
     assert not (out / "map.zarr").exists()  # it described the earlier map
     assert (out / "notes").is_dir()
+
+
+def test_an_error_that_ends_in_a_quote_keeps_it(drives, tmp_path, monkeypatch):
+    # the messages were stripped of quotes at both ends (meant for a KeyError's)
+    import uplam.distributed.build as build_module
+
+    def refuse(*args, **kwargs):
+        raise ImportError("the tile store needs zarr (>= 3.1.3): pip install 'uplam[dask]'")
+
+    monkeypatch.setattr(build_module, "build_map", refuse)
+    a, b = drives
+    result = CliRunner().invoke(app, ["map", str(a), str(b), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert result.output.strip().endswith("pip install 'uplam[dask]'"), result.output

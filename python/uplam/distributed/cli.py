@@ -27,6 +27,14 @@ def _fail(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
+def _message(exc: BaseException) -> str:
+    """The error's text: a KeyError's without the quotes ``str`` puts around it (the text of
+    other errors may end in a quote of its own, as in pip install 'uplam[dask]')."""
+    if isinstance(exc, KeyError) and len(exc.args) == 1:
+        return str(exc.args[0])
+    return str(exc)
+
+
 def _remove_stale_store(path: Path) -> None:
     """An earlier run's tile store in the run folder, which this run did not rewrite: removed,
     so that the folder holds one map. Only a folder that is a uplam tile store is touched."""
@@ -107,7 +115,7 @@ def fleet_map(
                 )
             )
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
-        raise _fail(str(exc).strip("'\"")) from None
+        raise _fail(_message(exc)) from None
 
     store_path = store
     if store_path is not None and Path(store_path).exists():
@@ -126,7 +134,7 @@ def fleet_map(
             overwrite=store is None,
         )
     except (KeyError, ValueError, FileNotFoundError, FileExistsError, ImportError, OSError) as exc:
-        raise _fail(str(exc).strip("'\"")) from None
+        raise _fail(_message(exc)) from None
 
     files: dict[str, Path] = {}
     if result.store is None:

@@ -24,6 +24,7 @@ block, so a store whose build did not finish is refused on open rather than read
 
 from __future__ import annotations
 
+import sys
 import threading
 import zlib
 from collections import OrderedDict
@@ -95,6 +96,11 @@ def _zarr() -> Any:
     try:
         import zarr
     except ImportError as exc:
+        if sys.version_info < (3, 11):
+            raise ImportError(
+                "the tile store needs zarr (>= 3.1.3), which needs Python >= 3.11 (this is "
+                f"Python {sys.version_info.major}.{sys.version_info.minor})"
+            ) from exc
         raise ImportError(
             "the tile store needs zarr (>= 3.1.3): pip install 'uplam[dask]'"
         ) from exc
