@@ -337,6 +337,8 @@ def _parallel_core_calls() -> None:
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork (POSIX)")
+# Python >= 3.12 warns about fork in a process with threads: forking after them is the point
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
 def test_a_process_forked_after_parallel_calls_can_make_them():
     # rayon's global pool has no threads in a forked child: its first parallel call waited
     # forever (fork is how Python's data loaders and multiprocessing start workers on Linux)

@@ -150,6 +150,7 @@ def _frame_digest(drive, index, queue):
 @pytest.mark.skipif(
     "fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork"
 )
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
 def test_frames_work_in_a_forked_child():
     """Rust thread pools do not survive fork; the simulation uses a per-process pool."""
     import hashlib
