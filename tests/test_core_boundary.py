@@ -319,7 +319,7 @@ def test_numpy_integers_are_accepted_as_integers():
 
 
 def _parallel_core_calls() -> None:
-    """One call of each parallel kernel family: grid, scoring, geometry."""
+    """One call of each parallel kernel family: grid, label packing, scoring, geometry."""
     rng = np.random.default_rng(0)
     m = 50_000
     grid = _core.PanopticGrid(0.2, 64, 4)
@@ -332,6 +332,9 @@ def _parallel_core_calls() -> None:
         1.0,
     )
     grid.dense("evidential", -250, -250, 500, 500, False)
+    _core.pack_global_labels(
+        rng.integers(0, 2, (600, 600)).astype(np.uint8), np.zeros((600, 600), np.int32), 2
+    )
     _score(particles=rng.uniform(0, 2, (2000, 3)))
     _core.cell_indices(rng.uniform(-5, 5, (m, 2)), 0.1)
 

@@ -53,16 +53,17 @@ def transform_points_se2(
     """(N, 2) float64 points -> (N, 2) float64, target <- source by (x, y, yaw)."""
 
 def checked_rigid_pose(pose: npt.NDArray[np.float64], name: str) -> npt.NDArray[np.float64]:
-    """A new (4, 4) float64 copy of a rigid transform (finite, R R^T within 1e-5 of I, det R
-    > 0, last row within 1e-9 of [0, 0, 0, 1], then set exactly); ValueError naming ``name``."""
+    """A new (4, 4) float64 copy of a rigid transform given as a C-contiguous (4, 4) float64
+    array (finite, R R^T within 1e-5 of I, det R > 0, last row within 1e-9 of [0, 0, 0, 1],
+    then set exactly); ValueError naming ``name``."""
 
 def project_points(
     points: npt.NDArray[np.float32] | npt.NDArray[np.float64],
     t_cam_lidar: npt.NDArray[np.float64],
     intrinsics: npt.NDArray[np.float64],
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """(N, C >= 3) LiDAR points -> (uv (N, 2), depth (N,)) float64: K (R p + t), divided by
-    the depth; NaN pixels where depth <= 0."""
+    """(N, C >= 3) C-contiguous float32 or float64 LiDAR points -> (uv (N, 2), depth (N,))
+    float64: K (R p + t), divided by the depth; NaN pixels where depth <= 0."""
 
 def cell_indices(points: npt.NDArray[np.float64], resolution: float) -> npt.NDArray[np.int64]:
     """(N, 2) float64 meters -> (N, 2) int64 floor(points / resolution)."""

@@ -63,9 +63,10 @@ class TileStoreGlobalMap(WindowedGlobalMap):
     reads the class layers of the tiles its cells lie in (through the store's tile cache).
     The poses are those a :class:`~uplam.localization.SparseGlobalMap` of the loaded store
     gives with the same random numbers. A uniform start still needs one dense window over the
-    box of all particles: where the drawn particles span 2^32 - 1 cells or more (likely when
-    the map's cells spread over a box that large), the first update fails
-    (``window_covering``: the particles are spread over too large an area).
+    box of all particles (grown by the local map's reach and the margin): where it would
+    exceed the scorer's limit (2^29 cells a side, fewer than 2^32 - 1 cells; likely when the
+    map's cells spread over a box that large), the first update fails (``window_covering``:
+    the particles are spread over too large an area).
     """
 
     centers_by_rank = True

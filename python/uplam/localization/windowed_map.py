@@ -38,8 +38,9 @@ _MAX_MARGIN_CELLS = float(1 << 40)
 
 
 def checked_ranks(ranks: object, count: int) -> np.ndarray:
-    """``ranks`` as a 1-D int64 array of ranks ``0 <= rank < count`` (a scalar gives one);
-    ValueError for other shapes, non-integers (floats, bools, text) or ranks out of range."""
+    """``ranks`` as a 1-D int64 array of ranks ``0 <= rank < count`` (a scalar gives one, an
+    empty array of any dtype none); ValueError for other shapes, non-integers (floats, bools,
+    text) or ranks out of range."""
     arr = np.asarray(ranks)
     if arr.ndim > 1:
         raise ValueError(f"ranks: expected a 1-D array of integers, got shape {arr.shape}")

@@ -132,12 +132,10 @@ fn pack_global_labels<'py>(
         &format!("({ny}, {nx})"),
     )?;
     let (c, i) = (c.as_slice()?, i.as_slice()?);
-    let out = py
-        .detach(|| {
-            let mut out = vec![0u8; c.len()];
-            loc::pack_labels(c, i, num_classes, &mut out).map(|_| out)
-        })
-        .map_err(core_err)?;
+    let out = detached(py, || {
+        let mut out = vec![0u8; c.len()];
+        loc::pack_labels(c, i, num_classes, &mut out).map(|_| out)
+    })?;
     let out = Array2::from_shape_vec((ny, nx), out)
         .map_err(|e| ShapeError::new_err(format!("classes: {e}")))?;
     Ok(out.into_pyarray(py))

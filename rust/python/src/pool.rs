@@ -3,7 +3,8 @@
 //! rayon's global pool does not survive `fork`: a child process forked after any parallel
 //! call (Python data loaders and `multiprocessing` fork by default on Linux) would wait
 //! forever at its first one. `uplam_core::parallel::install` runs the work in a pool owned by
-//! the current process; every binding whose core call uses rayon goes through [`detached`].
+//! the current process; every binding whose core call uses rayon goes through [`detached`]
+//! (the others release the GIL with `py.detach` alone).
 
 use pyo3::prelude::*;
 use uplam_core::{parallel, CoreError};
