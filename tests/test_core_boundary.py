@@ -365,3 +365,50 @@ def test_a_process_forked_after_parallel_calls_can_make_them():
             pytest.fail("the forked child's parallel calls did not return within 60 s")
         time.sleep(0.05)
     assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+
+
+_THREAD_PROBE = """
+import hashlib, numpy as np
+from uplam import _core
+rng = np.random.default_rng(4)
+grid = _core.PanopticGrid(0.1, 64, 4)
+for t in range(3):
+    m = 60_000
+    grid.integrate(rng.uniform(-40, 40, (m, 3)).astype(np.float32), np.eye(4),
+                   rng.uniform(1, 9, (m, 4)).astype(np.float32),
+                   rng.normal(0, 3, (m, 4)).astype(np.float32), None, float(t))
+digest = hashlib.sha256()
+for value in grid.raw().values():
+    digest.update(np.ascontiguousarray(value).tobytes())
+labels = rng.integers(0, 4, (300, 300)).astype(np.uint8)
+packed = _core.pack_global_labels(labels, np.zeros((300, 300), np.int32), 4)
+scores = _core.score_particles(
+    particles=rng.uniform(2, 28, (3000, 3)), global_labels=packed,
+    global_instances=np.zeros((300, 300), np.int32), flagged=True, window=(0, 0, 0.1),
+    local_xy=rng.uniform(-1, 1, (500, 2)), local_classes=rng.integers(0, 4, 500).astype(np.uint8),
+    local_uncertainty=rng.uniform(0, 1, 500).astype(np.float32),
+    local_instances=np.zeros(500, np.int32), num_classes=4, metric="miou", regularizer=10.0,
+    use_uncertainty=True, uncertainty_eps=1e-3, use_instances=True)
+for value in scores:
+    digest.update(np.ascontiguousarray(value).tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    import subprocess
+    import sys
+
+    digests = set()
+    for threads in ("1", "2", "3"):
+        env = {**os.environ, "RAYON_NUM_THREADS": threads}
+        out = subprocess.run(
+            [sys.executable, "-c", _THREAD_PROBE],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=True,
+        )
+        digests.add(out.stdout.strip())
+    assert len(digests) == 1, digests
