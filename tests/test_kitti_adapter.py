@@ -13,6 +13,7 @@ from uplam.perception.adapter import (
     adapt_logits,
     connected_instances,
     group_probabilities,
+    softmax,
 )
 from uplam.perception.street import fuse_street_probabilities, street_perception_image
 
@@ -81,6 +82,46 @@ def test_evidential_mode_sums_softplus_evidence() -> None:
     e = np.stack([sp[..., 0] + sp[..., 1], sp[..., 2], sp[..., 3] + sp[..., 4]], axis=-1)
     assert per.alpha == pytest.approx(e[..., :2] + 1.0, rel=1e-5)
     np.testing.assert_array_equal(per.valid, e.argmax(axis=-1) != 2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    channels=st.integers(1, 24),
+    scale=st.sampled_from([0.01, 1.0, 5.0, 40.0, 300.0]),
+    dtype=st.sampled_from([np.float32, np.float64]),
+)
+def test_group_kernels_match_the_numpy_formulas(seed, channels, scale, dtype) -> None:
+    from uplam import _core
+
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 6))
+    classes = rng.integers(-1, k, channels)  # -1: void
+    groups = tuple(tuple(int(c) for c in np.flatnonzero(classes == j)) for j in range(k))
+    mapping = ClassMapping(groups, num_source_channels=channels)
+    np.testing.assert_array_equal(mapping.channel_classes(), classes)
+    logits = (rng.normal(size=(5, 7, channels)) * scale).astype(dtype)
+    got = _core.group_probabilities(logits, mapping.channel_classes(), k)
+    want = group_probabilities(softmax(logits, axis=2), mapping)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    evidence = np.logaddexp(0.0, logits.astype(np.float64))
+    want_evidence = np.zeros((5, 7, k + 1))
+    for c in range(channels):
+        want_evidence[:, :, classes[c] if classes[c] >= 0 else k] += evidence[:, :, c]
+    got_evidence = _core.group_evidence(logits, mapping.channel_classes(), k)
+    np.testing.assert_allclose(got_evidence, want_evidence, rtol=1e-12, atol=1e-300)
+
+
+def test_group_kernels_check_their_arguments() -> None:
+    from uplam import _core
+
+    group = np.array([0, -1, 1], np.int32)
+    with pytest.raises(_core.ShapeError, match="logits"):
+        _core.group_probabilities(np.zeros((2, 2, 4), np.float32), group, 2)
+    with pytest.raises(_core.ShapeError, match="logits: expected a C-contiguous"):
+        _core.group_evidence(np.zeros((2, 2, 6), np.float32)[:, :, ::2], group, 2)
+    with pytest.raises(ValueError, match="group"):
+        _core.group_evidence(np.zeros((2, 2, 3), np.float32), np.array([0, 2, 1], np.int32), 2)
 
 
 @settings(max_examples=30, deadline=None)

@@ -30,6 +30,8 @@ __all__ = [
     "checked_rigid_pose",
     "evidential_logits",
     "gaussian_blur",
+    "group_evidence",
+    "group_probabilities",
     "kld_required_particles",
     "kld_sample_size",
     "pack_global_labels",
@@ -64,6 +66,22 @@ def project_points(
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """(N, C >= 3) C-contiguous float32 or float64 LiDAR points -> (uv (N, 2), depth (N,))
     float64: K (R p + t), divided by the depth; NaN pixels where depth <= 0."""
+
+def group_probabilities(
+    logits: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    group: npt.NDArray[np.int32],
+    num_classes: int,
+) -> npt.NDArray[np.float64]:
+    """(H, W, C) C-contiguous finite logits -> (H, W, K + 1) float64: the softmax over the C
+    channels summed per class (``group[c]``, -1 = void), void = clamp(1 - sum, 0, 1) last."""
+
+def group_evidence(
+    logits: npt.NDArray[np.float32] | npt.NDArray[np.float64],
+    group: npt.NDArray[np.int32],
+    num_classes: int,
+) -> npt.NDArray[np.float64]:
+    """(H, W, C) C-contiguous finite logits -> (H, W, K + 1) float64: softplus summed per
+    class, the void channels' sum last."""
 
 def cell_indices(points: npt.NDArray[np.float64], resolution: float) -> npt.NDArray[np.int64]:
     """(N, 2) float64 meters -> (N, 2) int64 floor(points / resolution)."""

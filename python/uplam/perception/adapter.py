@@ -32,8 +32,9 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
+from uplam import _core
 from uplam.classes import VOID_ID, ClassTaxonomy
-from uplam.data.perception_image import PerceptionImage, inverse_softplus, softplus
+from uplam.data.perception_image import PerceptionImage, inverse_softplus
 
 AdapterMode = Literal["softmax", "evidential"]
 PROBABILITY_EPS = 1e-6
@@ -89,6 +90,13 @@ class ClassMapping:
     def void_channels(self) -> tuple[int, ...]:
         used = {c for g in self.groups for c in g}
         return tuple(c for c in range(self.num_source_channels) if c not in used)
+
+    def channel_classes(self) -> np.ndarray:
+        """(C,) int32: the target class of each source channel, -1 for void."""
+        out = np.full(self.num_source_channels, -1, np.int32)
+        for k, group in enumerate(self.groups):
+            out[list(group)] = k
+        return out
 
 
 def softmax(logits: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -158,27 +166,25 @@ def adapt_logits(
     raw = _channels(raw, mapping.num_source_channels, "logits")
     if not np.all(np.isfinite(raw)):
         raise ValueError("logits: contains NaN or inf")
+    if mode not in ("softmax", "evidential"):
+        raise ValueError(f"mode: expected 'softmax' or 'evidential', got {mode!r}")
+    # the per-pixel sums over the C channels are Rust (parallel, one pass per pixel): in
+    # float64 numpy they took 150-300 ms for a KITTI-sized image of 19 channels
+    if raw.dtype not in (np.float32, np.float64):
+        raw = raw.astype(np.float64)
+    raw = np.ascontiguousarray(raw)
+    group = mapping.channel_classes()
     if mode == "softmax":
-        return perception_from_group_probabilities(
-            group_probabilities(softmax(raw, axis=2), mapping), instance, eps
-        )
-    if mode == "evidential":
-        evidence = softplus(raw.astype(np.float64))
-        grouped = np.zeros((*raw.shape[:2], mapping.num_classes + 1), dtype=np.float64)
-        for k, group in enumerate(mapping.groups):
-            if group:
-                grouped[:, :, k] = evidence[:, :, list(group)].sum(axis=2)
-        void = mapping.void_channels
-        if void:
-            grouped[:, :, -1] = evidence[:, :, list(void)].sum(axis=2)
-        valid = np.argmax(grouped, axis=2) != mapping.num_classes
-        if not void:
-            valid[:] = True
-        alpha = (grouped[:, :, :-1] + 1.0).astype(np.float32)
-        class_logits = inverse_softplus(grouped[:, :, :-1]).astype(np.float32)
-        inst = np.zeros(raw.shape[:2], np.int32) if instance is None else instance
-        return PerceptionImage(alpha=alpha, instance=inst, valid=valid, logits=class_logits)
-    raise ValueError(f"mode: expected 'softmax' or 'evidential', got {mode!r}")
+        probabilities = _core.group_probabilities(raw, group, mapping.num_classes)
+        return perception_from_group_probabilities(probabilities, instance, eps)
+    grouped = _core.group_evidence(raw, group, mapping.num_classes)  # "evidential"
+    valid = np.argmax(grouped, axis=2) != mapping.num_classes
+    if not mapping.void_channels:
+        valid[:] = True
+    alpha = (grouped[:, :, :-1] + 1.0).astype(np.float32)
+    class_logits = inverse_softplus(grouped[:, :, :-1]).astype(np.float32)
+    inst = np.zeros(raw.shape[:2], np.int32) if instance is None else instance
+    return PerceptionImage(alpha=alpha, instance=inst, valid=valid, logits=class_logits)
 
 
 def connected_instances(

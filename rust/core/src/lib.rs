@@ -6,6 +6,7 @@
 //! Conventions: vehicle frame x forward, y left, z up; poses are world <- vehicle;
 //! yaw in radians; cell index = floor(coordinate / resolution).
 
+pub mod adapter;
 pub mod buffer;
 pub mod error;
 pub mod geometry;

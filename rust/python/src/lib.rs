@@ -9,6 +9,7 @@ mod errors;
 mod geometry;
 mod localization;
 mod mapping;
+mod perception;
 mod pool;
 mod simulation;
 mod validate;
@@ -21,5 +22,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     simulation::register(m)?;
     localization::register(m)?;
     mapping::register(m)?;
+    perception::register(m)?;
     Ok(())
 }
