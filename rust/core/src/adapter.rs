@@ -37,6 +37,33 @@ fn check(values: usize, group: &[i32], classes: usize, out: usize) -> Result<usi
     Ok(pixels)
 }
 
+/// `pixel(logits, sums, scratch)` for every pixel, in parallel (one `scratch` per task), after
+/// the shapes and `group` are checked.
+fn for_each_pixel<T, S, F>(
+    logits: &[T],
+    group: &[i32],
+    classes: usize,
+    out: &mut [f64],
+    scratch: impl Fn() -> S + Sync + Send,
+    pixel: F,
+) -> Result<()>
+where
+    T: Sync,
+    F: Fn(&[T], &mut [f64], &mut S) + Sync + Send,
+{
+    check(logits.len(), group, classes, out.len())?;
+    let (c, k1) = (group.len(), classes + 1);
+    logits
+        .par_chunks(PIXELS_PER_TASK * c)
+        .zip(out.par_chunks_mut(PIXELS_PER_TASK * k1))
+        .for_each_init(scratch, |s, (o, p)| {
+            for (o, p) in o.chunks_exact(c).zip(p.chunks_exact_mut(k1)) {
+                pixel(o, p, s);
+            }
+        });
+    Ok(())
+}
+
 /// Softmax probabilities summed per group: `q_c = exp(o_c - max_c o) / sum exp(..)`, group k
 /// the sum of its channels' `q`, void `clamp(1 - sum_k P_k, 0, 1)` (unlisted channels are
 /// void). Logits must be finite (the caller checks).
@@ -46,35 +73,28 @@ pub fn group_probabilities<T: Copy + Into<f64> + Sync>(
     classes: usize,
     out: &mut [f64],
 ) -> Result<()> {
-    check(logits.len(), group, classes, out.len())?;
-    let c = group.len();
-    let k1 = classes + 1;
-    let pixel = |o: &[T], p: &mut [f64], e: &mut Vec<f64>| {
-        let m = o.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v.into()));
-        e.clear();
-        e.extend(o.iter().map(|&v| (v.into() - m).exp()));
-        let total: f64 = e.iter().sum();
-        p.fill(0.0);
-        for (&g, &ev) in group.iter().zip(e.iter()) {
-            if g >= 0 {
-                p[g as usize] += ev / total;
-            }
-        }
-        let classed: f64 = p[..classes].iter().sum();
-        p[classes] = (1.0 - classed).clamp(0.0, 1.0);
-    };
-    logits
-        .par_chunks(PIXELS_PER_TASK * c)
-        .zip(out.par_chunks_mut(PIXELS_PER_TASK * k1))
-        .for_each_init(
-            || Vec::with_capacity(c),
-            |e, (o, p)| {
-                for (o, p) in o.chunks_exact(c).zip(p.chunks_exact_mut(k1)) {
-                    pixel(o, p, e);
+    let scratch = || Vec::with_capacity(group.len());
+    for_each_pixel(
+        logits,
+        group,
+        classes,
+        out,
+        scratch,
+        |o, p, e: &mut Vec<f64>| {
+            let m = o.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v.into()));
+            e.clear();
+            e.extend(o.iter().map(|&v| (v.into() - m).exp()));
+            let total: f64 = e.iter().sum();
+            p.fill(0.0);
+            for (&g, &ev) in group.iter().zip(e.iter()) {
+                if g >= 0 {
+                    p[g as usize] += ev / total;
                 }
-            },
-        );
-    Ok(())
+            }
+            let classed: f64 = p[..classes].iter().sum();
+            p[classes] = (1.0 - classed).clamp(0.0, 1.0);
+        },
+    )
 }
 
 /// Evidence `softplus(o) = max(o, 0) + log1p(exp(-|o|))` summed per group, void (the sum over
@@ -85,24 +105,22 @@ pub fn group_evidence<T: Copy + Into<f64> + Sync>(
     classes: usize,
     out: &mut [f64],
 ) -> Result<()> {
-    check(logits.len(), group, classes, out.len())?;
-    let c = group.len();
-    let k1 = classes + 1;
-    logits
-        .par_chunks(PIXELS_PER_TASK * c)
-        .zip(out.par_chunks_mut(PIXELS_PER_TASK * k1))
-        .for_each(|(o, p)| {
-            for (o, p) in o.chunks_exact(c).zip(p.chunks_exact_mut(k1)) {
-                p.fill(0.0);
-                for (&g, &v) in group.iter().zip(o.iter()) {
-                    let x: f64 = v.into();
-                    let evidence = x.max(0.0) + (-x.abs()).exp().ln_1p();
-                    let slot = if g >= 0 { g as usize } else { classes };
-                    p[slot] += evidence;
-                }
+    for_each_pixel(
+        logits,
+        group,
+        classes,
+        out,
+        || (),
+        |o, p, _| {
+            p.fill(0.0);
+            for (&g, &v) in group.iter().zip(o.iter()) {
+                let x: f64 = v.into();
+                let evidence = x.max(0.0) + (-x.abs()).exp().ln_1p();
+                let slot = if g >= 0 { g as usize } else { classes };
+                p[slot] += evidence;
             }
-        });
-    Ok(())
+        },
+    )
 }
 
 #[cfg(test)]
