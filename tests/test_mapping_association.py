@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -58,16 +60,9 @@ def test_logits_images_associate_without_converting_the_image(seed):
     a = associate(pts, lazy, calib, max_range_m=35.0)
     b = associate(pts, eager, calib, max_range_m=35.0)
     assert all(p._alpha is None for p in lazy.values())
-    for name in (
-        "points",
-        "alpha",
-        "uncertainty",
-        "instance",
-        "log_odds",
-        "camera",
-        "source_index",
-    ):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    for f in dataclasses.fields(a):
+        if isinstance(getattr(a, f.name), np.ndarray):
+            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
     assert a.counts == b.counts
 
 
