@@ -169,6 +169,12 @@ def test_bad_meta_and_poses(written, tmp_path):
     with pytest.raises(DriveFormatError, match="expected 3 lines"):
         FolderDataset(copy)
     (copy / "meta.json").unlink()
+    # a drive without meta.json (written last) is an interrupted write, and says so
+    with pytest.raises(DriveFormatError, match=r"an unfinished drive \(its meta\.json"):
+        FolderDataset(copy)
+    assert FolderDataset.detect(copy)
+    (copy / "notes.txt").write_text("mine")  # not a drive's entry: not claimed
+    assert not FolderDataset.detect(copy)
     with pytest.raises(DriveFormatError, match=r"meta\.json: file is missing"):
         FolderDataset(copy)
 

@@ -16,6 +16,7 @@ from uplam.cli import (
     simulate_cmd,
     train_cmd,
 )
+from uplam.cli.interrupts import exit_status, handle_sigterm, interruptible
 
 app = typer.Typer(
     name="uplam",
@@ -25,12 +26,12 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(config_cmd.app, name="config")
-app.command("simulate")(simulate_cmd.simulate)
-app.command("localize")(localize_cmd.localize)
-app.command("map")(map_cmd.map_command)
-app.command("demo")(demo_cmd.demo)
-app.command("train")(train_cmd.train)
-app.command("infer")(infer_cmd.infer)
+app.command("simulate")(interruptible(simulate_cmd.simulate))
+app.command("localize")(interruptible(localize_cmd.localize))
+app.command("map")(interruptible(map_cmd.map_command))
+app.command("demo")(interruptible(demo_cmd.demo))
+app.command("train")(interruptible(train_cmd.train))
+app.command("infer")(interruptible(infer_cmd.infer))
 
 
 def _version_callback(value: bool) -> None:
@@ -74,4 +75,9 @@ def root(
 
 
 def main() -> None:
-    app()
+    handle_sigterm()
+    try:
+        app()
+    except KeyboardInterrupt as exc:  # while typer builds the commands, before any runs
+        typer.echo("error: interrupted", err=True)
+        raise SystemExit(exit_status(exc)) from None

@@ -40,8 +40,9 @@ def demo(
     Generates the synthetic drive and a second pass through the same town, builds the map
     with all three aggregators, evaluates it, runs the localization ablations over seeds, and
     writes report.md, metrics.json, details.json, figures and the resolved config."""
+    from uplam.cli.interrupts import abandon_on_interrupt
     from uplam.demo import demo_config, print_tables, run_demo, write_outputs
-    from uplam.io.results import OutputFolderError, create_run_dir, prepare_output_dir
+    from uplam.io.results import OutputFolderError, RunFolder, check_output_dir
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -51,7 +52,8 @@ def demo(
         raise typer.Exit(code=2) from None
     root = cfg.run.results_dir
     try:
-        run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
+        # checked now, created when the results are there: a run stopped before leaves nothing
+        check_output_dir(out if out is not None else root)
     except OutputFolderError as exc:
         typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=2) from None
@@ -59,6 +61,14 @@ def demo(
     result = run_demo(cfg, progress=progress)
     result.timings["total_s"] = round(time.perf_counter() - start, 3)
     command = "uplam " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["demo"] else "uplam demo"
-    metrics, details = write_outputs(result, run_dir, quick=quick, command=command)
+    try:
+        folder = RunFolder.open(out, root)
+    except OutputFolderError as exc:
+        typer.echo(f"error: --out: {exc}", err=True)
+        raise typer.Exit(code=1) from None
+    with abandon_on_interrupt(folder):
+        folder.begin_writing("report.md", "metrics.json", "details.json")
+        metrics, details = write_outputs(result, folder.path, quick=quick, command=command)
+        folder.complete()
     print_tables(metrics, details)
-    typer.echo(f"wrote {run_dir} ({result.timings['total_s']:.1f} s)")
+    typer.echo(f"wrote {folder.path} ({result.timings['total_s']:.1f} s)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -64,7 +64,7 @@ def infer(
         raise typer.Exit(code=2) from None
     from tqdm.auto import tqdm
 
-    from uplam.io import atomic_write_text, create_run_dir, discard_run_dir
+    from uplam.io import create_run_dir, discard_run_dir
     from uplam.perception.inference import EvidentialSegmenter
     from uplam.perception.mapillary import read_rgb
     from uplam.perception.prediction_io import save_prediction
@@ -76,7 +76,7 @@ def infer(
     except (FileNotFoundError, ValueError, RuntimeError) as exc:
         raise refused(exc) from None
     stems = unique_stems(files)
-    index = []
+    index: list[dict[str, Any]] = []
     try:
         for s in tqdm(range(0, len(files), batch_size), desc="infer", disable=not progress):
             chunk = list(range(s, min(s + batch_size, len(files))))
@@ -91,16 +91,27 @@ def infer(
         discard_run_dir(run_dir)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
-    atomic_write_text(
-        run_dir / "index.json",
-        json.dumps(
-            {
-                "checkpoint": str(checkpoint),
-                "classes": list(segmenter.taxonomy.names),
-                "images": index,
-            },
-            indent=2,
-        )
-        + "\n",
-    )
+    except KeyboardInterrupt as exc:
+        # the predictions written so far stay, listed in index.json
+        _write_index(run_dir, checkpoint, segmenter.taxonomy.names, index, interrupted=True)
+        note = f"{len(index)} of {len(files)} predictions in {run_dir} (index.json lists them)"
+        raise type(exc)(note) from None
+    _write_index(run_dir, checkpoint, segmenter.taxonomy.names, index, interrupted=False)
     typer.echo(f"wrote {len(files)} predictions to {run_dir}")
+
+
+def _write_index(
+    run_dir: Path,
+    checkpoint: Path,
+    classes: tuple[str, ...],
+    images: list[dict[str, Any]],
+    *,
+    interrupted: bool,
+) -> None:
+    from uplam.io import atomic_write_text
+
+    index: dict[str, Any] = {"checkpoint": str(checkpoint), "classes": list(classes)}
+    if interrupted:
+        index["interrupted"] = True
+    index["images"] = images
+    atomic_write_text(run_dir / "index.json", json.dumps(index, indent=2) + "\n")

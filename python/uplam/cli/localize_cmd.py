@@ -100,19 +100,12 @@ def localize(
     Writes per run folder, per seed, the trajectory (TUM, KITTI, .npy) and the per-frame
     errors (CSV); metrics.json, config.yaml, an error plot (errors.png) and the map with the
     trajectories (trajectory.png)."""
+    from uplam.cli.interrupts import abandon_on_interrupt
     from uplam.data.dataset import check_taxonomy
     from uplam.data.registry import DataloaderRegistry
-    from uplam.io.atomic import atomic_write_text
-    from uplam.io.results import (
-        OutputFolderError,
-        check_output_dir,
-        create_run_dir,
-        prepare_output_dir,
-    )
-    from uplam.localization import Localizer, aggregate_over_seeds
+    from uplam.io.results import OutputFolderError, RunFolder, check_output_dir
+    from uplam.localization import Localizer
     from uplam.localization.ablations import ablation_config
-    from uplam.localization.plots import plot_errors, plot_trajectories_on_map
-    from uplam.localization.trajectory import write_kitti, write_npy, write_tum
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -178,10 +171,34 @@ def localize(
         raise typer.Exit(code=1) from None
 
     try:
-        root = cfg.run.results_dir
-        run_dir = prepare_output_dir(out) if out is not None else create_run_dir(root)
+        folder = RunFolder.open(out, cfg.run.results_dir)
     except OutputFolderError as exc:
         raise refused(exc) from None
+    with abandon_on_interrupt(folder):
+        folder.begin_writing("metrics.json")
+        _write_outputs(
+            folder.path, runs, cfg, dataset, map_dir, global_map, odometry, reference_spec
+        )
+        folder.complete()
+    typer.echo(f"wrote {folder.path}")
+
+
+def _write_outputs(
+    run_dir: Path,
+    runs: list[Any],
+    cfg: Any,
+    dataset: Path,
+    map_dir: str,
+    global_map: Any,
+    odometry: str,
+    reference_spec: str,
+) -> None:
+    """The run folder's files (metrics.json last) and the metrics table."""
+    from uplam.io.atomic import atomic_write_text
+    from uplam.localization import aggregate_over_seeds
+    from uplam.localization.plots import plot_errors, plot_trajectories_on_map
+    from uplam.localization.trajectory import write_kitti, write_npy, write_tum
+
     cfg.save_yaml(run_dir / "config.yaml")
     _remove_stale_seed_files(run_dir, [r.seed for r in runs])
     per_seed = {}
@@ -231,7 +248,6 @@ def localize(
             "MAE over seeds: "
             + ", ".join(f"{k} {v:.3f}{' deg' if k == 'yaw' else ' m'}" for k, v in mean.items())
         )
-    typer.echo(f"wrote {run_dir}")
 
 
 _TABLE_ERRORS = (

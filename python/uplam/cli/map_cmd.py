@@ -11,6 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
+from uplam.cli.interrupts import abandon_on_interrupt
 from uplam.cli.options import ConfigFileOption, OverridesOption, check_device_name, error_text
 
 METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax or latest."
@@ -287,25 +288,27 @@ def map_command(
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
         try:
-            fleet_map(
-                datasets,
-                run_dir=fleet_folder.path,
-                cfg=cfg,
-                dataloader=dataloader,
-                perception=perception,
-                poses=poses,
-                device=device,
-                start=start,
-                stop=stop,
-                scheduler=scheduler,
-                workers=workers,
-                store=store,
-                progress=progress,
-            )
+            with abandon_on_interrupt(fleet_folder):
+                fleet_map(
+                    datasets,
+                    run_dir=fleet_folder.path,
+                    cfg=cfg,
+                    dataloader=dataloader,
+                    perception=perception,
+                    poses=poses,
+                    device=device,
+                    start=start,
+                    stop=stop,
+                    scheduler=scheduler,
+                    workers=workers,
+                    store=store,
+                    progress=progress,
+                )
         except typer.Exit as exc:
             if exc.exit_code:
                 fleet_folder.discard()
             raise
+        fleet_folder.complete()
         return
     if workers is not None:
         raise _fail("--workers needs --scheduler (local or a scheduler address)")
@@ -334,88 +337,97 @@ def map_command(
         folder = RunFolder.open(out, cfg.run.results_dir)
     except OutputFolderError as exc:
         raise _fail(f"--out: {exc}") from None
-    run_dir = folder.path
-    try:
-        if kind == "dataset" and gt_poses(ds) is None:
-            pose_table = None  # each frame's own pose, read while mapping
-        else:
-            pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
-    except (ValueError, FileNotFoundError, ImportError) as exc:
-        folder.discard()
-        raise _fail(error_text(exc)) from None
+    with abandon_on_interrupt(folder):
+        run_dir = folder.path
+        try:
+            if kind == "dataset" and gt_poses(ds) is None:
+                pose_table = None  # each frame's own pose, read while mapping
+            else:
+                pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
+        except (ValueError, FileNotFoundError, ImportError) as exc:
+            folder.discard()
+            raise _fail(error_text(exc)) from None
 
-    builder = MapBuilder(cfg)
-    t0 = time.perf_counter()
-    bar = tqdm(
-        range(start, end), desc="mapping", unit="frame", dynamic_ncols=True, disable=not progress
-    )
-    try:
-        for i in bar:
-            frame = ds[i]
-            pose = pose_table[i] if pose_table is not None else frame.pose_world_vehicle
-            if pose is None:
-                raise ValueError(
-                    f"frame {i} has no pose_world_vehicle and the dataset no gt_poses; "
-                    "pass --poses file:PATH or --poses kiss-icp (LiDAR odometry)"
-                )
-            report = builder.integrate(frame, provider(frame), pose)
-            bar.set_postfix(points=report.integrated, cells=builder.num_cells, refresh=False)
-    except ValueError as exc:
+        builder = MapBuilder(cfg)
+        t0 = time.perf_counter()
+        bar = tqdm(
+            range(start, end),
+            desc="mapping",
+            unit="frame",
+            dynamic_ncols=True,
+            disable=not progress,
+        )
+        try:
+            for i in bar:
+                frame = ds[i]
+                pose = pose_table[i] if pose_table is not None else frame.pose_world_vehicle
+                if pose is None:
+                    raise ValueError(
+                        f"frame {i} has no pose_world_vehicle and the dataset no gt_poses; "
+                        "pass --poses file:PATH or --poses kiss-icp (LiDAR odometry)"
+                    )
+                report = builder.integrate(frame, provider(frame), pose)
+                bar.set_postfix(points=report.integrated, cells=builder.num_cells, refresh=False)
+        except ValueError as exc:
+            bar.close()
+            folder.discard()
+            text = str(exc) if str(exc).startswith(f"frame {i}") else f"frame {i}: {exc}"
+            raise _fail(f"{dataset}: {text}", code=1) from None
         bar.close()
-        folder.discard()
-        text = str(exc) if str(exc).startswith(f"frame {i}") else f"frame {i}: {exc}"
-        raise _fail(f"{dataset}: {text}", code=1) from None
-    bar.close()
-    elapsed = time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
 
-    panoptic_map = builder.final_map()
-    chosen = cfg.mapping.method
-    files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
-    window = panoptic_map.window()
-    files.update(_write_map_images(panoptic_map, run_dir, chosen, cfg.mapping.ros_export))
-    files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
-    scores = None
-    unscored = _why_not_scored(panoptic_map, gt)
-    if gt is not None and unscored is None:
-        scores = _evaluate_against_ground_truth(panoptic_map, gt, cfg, progress)
-        files["metrics"] = run_dir / "metrics.json"
-        atomic_write_text(files["metrics"], json.dumps({"mapping": scores}, indent=2) + "\n")
-    else:
-        _remove_stale(run_dir, ("metrics.json",))
-        if unscored is not None:
-            typer.echo(f"warning: {unscored}; skipped the scores (metrics.json)", err=True)
-    summary = {
-        "dataset": str(dataset),
-        "method": chosen,
-        "perception": perception,
-        "poses": poses,
-        "frames": builder.counters.frames,
-        "frame_range": {"start": start, "stop": end},
-        "points": builder.counters.to_dict(),
-        "observed_cells": panoptic_map.num_cells,
-        "tiles": panoptic_map.num_tiles,
-        "memory_bytes": panoptic_map.memory_bytes,
-        "bytes_per_cell": round(panoptic_map.bytes_per_cell, 2) if panoptic_map.num_cells else None,
-        "landmarks": len(panoptic_map.landmarks),
-        "window": {
-            "ix0": window.ix0,
-            "iy0": window.iy0,
-            "nx": window.nx,
-            "ny": window.ny,
-            "resolution_m": window.resolution,
-        },
-        "elapsed_s": round(elapsed, 3),
-        "files": {k: v.name for k, v in files.items()},
-    }
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
-    if scores is not None:
-        _print_scores_table(scores, cfg)
-    c = builder.counters
-    typer.echo(
-        f"mapped {c.frames} frames: {c.integrated} points integrated, {c.dropped} dropped "
-        f"({c.association.non_finite} non-finite, {c.association.out_of_range} out of range, "
-        f"{c.association.behind_cameras} behind cameras, "
-        f"{c.association.outside_images} outside images, "
-        f"{c.association.void} void); {panoptic_map.num_cells} cells, "
-        f"{len(panoptic_map.landmarks)} landmarks -> {run_dir}"
-    )
+        panoptic_map = builder.final_map()
+        chosen = cfg.mapping.method
+        folder.begin_writing("summary.json", "metrics.json")
+        files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
+        window = panoptic_map.window()
+        files.update(_write_map_images(panoptic_map, run_dir, chosen, cfg.mapping.ros_export))
+        files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
+        scores = None
+        unscored = _why_not_scored(panoptic_map, gt)
+        if gt is not None and unscored is None:
+            scores = _evaluate_against_ground_truth(panoptic_map, gt, cfg, progress)
+            files["metrics"] = run_dir / "metrics.json"
+            atomic_write_text(files["metrics"], json.dumps({"mapping": scores}, indent=2) + "\n")
+        else:
+            _remove_stale(run_dir, ("metrics.json",))
+            if unscored is not None:
+                typer.echo(f"warning: {unscored}; skipped the scores (metrics.json)", err=True)
+        summary = {
+            "dataset": str(dataset),
+            "method": chosen,
+            "perception": perception,
+            "poses": poses,
+            "frames": builder.counters.frames,
+            "frame_range": {"start": start, "stop": end},
+            "points": builder.counters.to_dict(),
+            "observed_cells": panoptic_map.num_cells,
+            "tiles": panoptic_map.num_tiles,
+            "memory_bytes": panoptic_map.memory_bytes,
+            "bytes_per_cell": round(panoptic_map.bytes_per_cell, 2)
+            if panoptic_map.num_cells
+            else None,
+            "landmarks": len(panoptic_map.landmarks),
+            "window": {
+                "ix0": window.ix0,
+                "iy0": window.iy0,
+                "nx": window.nx,
+                "ny": window.ny,
+                "resolution_m": window.resolution,
+            },
+            "elapsed_s": round(elapsed, 3),
+            "files": {k: v.name for k, v in files.items()},
+        }
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+        folder.complete()
+        if scores is not None:
+            _print_scores_table(scores, cfg)
+        c = builder.counters
+        typer.echo(
+            f"mapped {c.frames} frames: {c.integrated} points integrated, {c.dropped} dropped "
+            f"({c.association.non_finite} non-finite, {c.association.out_of_range} out of range, "
+            f"{c.association.behind_cameras} behind cameras, "
+            f"{c.association.outside_images} outside images, "
+            f"{c.association.void} void); {panoptic_map.num_cells} cells, "
+            f"{len(panoptic_map.landmarks)} landmarks -> {run_dir}"
+        )

@@ -120,5 +120,9 @@ def simulate(
     except (FileExistsError, NotADirectoryError, PermissionError) as exc:
         typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    except KeyboardInterrupt as exc:
+        unfinished = Path(out).is_dir() and any(Path(out).iterdir())
+        note = f"{out} is an unfinished drive (no meta.json); --overwrite replaces it"
+        raise type(exc)(*([note] if unfinished else [])) from None
     cfg.save_yaml(Path(out) / "config.yaml")
     typer.echo(f"wrote {out} ({len(drive)} frames) in {time.perf_counter() - t0:.1f} s")

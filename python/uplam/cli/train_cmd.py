@@ -95,6 +95,12 @@ def train(
         discard_run_dir(run_dir)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
+    except KeyboardInterrupt as exc:
+        # the run folder stays: its checkpoints resume the training
+        discard_run_dir(run_dir)  # only if it is still empty
+        resumable = run_dir / "checkpoints" / "last.safetensors"
+        note = f"resume with uplam train ... --resume {resumable}" if resumable.is_file() else ""
+        raise type(exc)(*([note] if note else [])) from None
     last = result.history[-1] if result.history else {}
     val_metrics = last.get("val", {}) if isinstance(last, dict) else {}
     typer.echo(

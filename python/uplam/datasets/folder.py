@@ -18,7 +18,8 @@ Users convert their own drives into it (docs/dataset-format.md is the reference)
       ground_truth/landmarks.csv      optional: id,class_id,x,y,z,observations
 
 Every file is written atomically, meta.json last: a folder without meta.json is an
-unfinished write and is not detected as a drive. Nothing is pickled.
+unfinished write (an interrupted ``uplam simulate``): it is not read as a drive (opening it says
+so), and ``--overwrite`` / ``overwrite=True`` replace it. Nothing is pickled.
 """
 
 from __future__ import annotations
@@ -232,16 +233,34 @@ def check_drive_folder(out: str | Path, *, overwrite: bool = False) -> bool:
     if folder.exists() and not folder.is_dir():
         raise FileExistsError(f"{folder}: exists and is not a folder")
     if folder.exists() and any(folder.iterdir()):
-        is_drive = FolderDataset.detect(folder)
+        unfinished = is_unfinished_drive(folder)
+        is_drive = unfinished or FolderDataset.detect(folder)
         if not (overwrite and is_drive):
+            what = (
+                "an unfinished uplam drive (an interrupted write)"
+                if unfinished
+                else "an uplam drive"
+            )
             hint = (
-                " (an uplam drive: overwrite=True, or --overwrite on the command line, replaces it)"
+                f" ({what}: overwrite=True, or --overwrite on the command line, replaces it)"
                 if is_drive
                 else " and not an uplam drive"
             )
             raise FileExistsError(f"{folder}: not empty{hint}")
         return True
     return False
+
+
+def is_unfinished_drive(folder: str | Path) -> bool:
+    """A drive whose write stopped before meta.json: no meta.json, a ``lidar/`` folder, and
+    nothing but the entries of a drive (and the temporary files of atomic writes)."""
+    path = Path(folder)
+    if (path / "meta.json").exists() or not (path / "lidar").is_dir():
+        return False
+    return all(
+        e.name in _DRIVE_ENTRIES or (e.name.startswith(".") and e.name.endswith(".tmp"))
+        for e in path.iterdir()
+    )
 
 
 def prepare_drive_folder(out: str | Path, *, overwrite: bool = False) -> Path:
@@ -408,8 +427,12 @@ _DRIVE_ENTRIES = (
 
 
 def _remove_drive(folder: Path) -> None:
-    """Delete the files of the uplam drive at ``folder`` (meta.json first), nothing else."""
-    (folder / "meta.json").unlink()
+    """Delete the files of the uplam drive at ``folder`` (meta.json first), nothing else (and
+    the temporary files an interrupted write left)."""
+    (folder / "meta.json").unlink(missing_ok=True)
+    for leftover in folder.glob(".*.tmp"):
+        if leftover.is_file():
+            leftover.unlink()
     for entry in _DRIVE_ENTRIES:
         path = folder / entry
         if path.is_dir():
@@ -461,11 +484,12 @@ class FolderDataset:
 
     @classmethod
     def detect(cls, path: Path) -> bool:
-        """A folder whose meta.json says this format, or a broken meta.json beside a lidar/
-        folder (claimed, so that opening it says what is wrong with the file)."""
+        """A folder whose meta.json says this format, a broken meta.json beside a lidar/
+        folder, or an unfinished drive (:func:`is_unfinished_drive`); the last two are claimed
+        so that opening them says what is wrong."""
         meta = Path(path) / "meta.json"
         if not meta.is_file():
-            return False
+            return is_unfinished_drive(path)
         try:
             data = json.loads(meta.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
@@ -483,6 +507,11 @@ class FolderDataset:
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
         except FileNotFoundError:
+            if is_unfinished_drive(self.path):
+                raise DriveFormatError(
+                    f"{self.path}: an unfinished drive (its meta.json, written last, is missing: "
+                    "the write was interrupted); write it again, e.g. uplam simulate --overwrite"
+                ) from None
             raise DriveFormatError(
                 f"{meta_path}: file is missing (not an uplam drive, or an unfinished write)"
             ) from None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -97,10 +98,13 @@ def _run_key(name: str) -> tuple[str, int] | None:
     return (stamp, int(rest)) if sep == "_" and rest.isdigit() else None
 
 
-def create_run_dir(root: str | Path = "results", now: datetime | None = None) -> Path:
+def create_run_dir(
+    root: str | Path = "results", now: datetime | None = None, *, link_latest: bool = True
+) -> Path:
     """Create ``root/<YYYY-MM-DD_HH-MM-SS>`` (suffixed ``_1``, ``_2`` on a clash) and point
-    ``root/latest`` at it. Returns the new folder; raises :class:`OutputFolderError` when
-    ``root`` cannot be a folder."""
+    ``root/latest`` at it (with ``link_latest=False`` the caller does so once the run is
+    complete: :meth:`RunFolder.complete`). Returns the new folder; raises
+    :class:`OutputFolderError` when ``root`` cannot be a folder."""
     base = prepare_output_dir(root)
     stamp = (now or datetime.now()).strftime("%Y-%m-%d_%H-%M-%S")
     run = base / stamp
@@ -112,7 +116,8 @@ def create_run_dir(root: str | Path = "results", now: datetime | None = None) ->
         except FileExistsError:
             n += 1
             run = base / f"{stamp}_{n}"
-    update_latest_link(base, run)
+    if link_latest:
+        update_latest_link(base, run)
     return run
 
 
@@ -138,22 +143,48 @@ def update_latest_link(root: Path, run: Path) -> None:
 @dataclass(frozen=True)
 class RunFolder:
     """The output folder of one command run and what the command created for it, so that a
-    failed run can take it back (:func:`discard_run_dir`)."""
+    failed or interrupted run can take it back.
+
+    A new ``results/<timestamp>/`` folder becomes ``results/latest`` only when the run is
+    complete (:meth:`complete`), so ``latest`` never names an unfinished run."""
 
     path: Path
     created_from: Path | None  # outermost folder this run created; None: ``path`` existed
+    new_run: bool = False  # a results/<timestamp>/ folder, linked as latest when complete
 
     @classmethod
     def open(cls, out: str | Path | None, results_root: str | Path) -> RunFolder:
         """``out`` itself (created with its parents if needed), or a new
         ``results_root/<timestamp>/`` without ``out``; raises :class:`OutputFolderError`."""
         if out is None:
-            run = create_run_dir(results_root)
-            return cls(run, run)
+            run = create_run_dir(results_root, link_latest=False)
+            return cls(run, run, new_run=True)
         created_from = first_missing_folder(out)
         return cls(prepare_output_dir(out), created_from)
+
+    def begin_writing(self, *markers: str) -> None:
+        """Before the first output file: remove ``markers``, the files an earlier run in this
+        folder wrote last to say it was complete (``summary.json``, ``metrics.json``), so that
+        a run stopped while it replaces the other files leaves no summary of files it did not
+        write. Each file itself is replaced atomically."""
+        for name in markers:
+            (self.path / name).unlink(missing_ok=True)
+
+    def complete(self) -> None:
+        """The run wrote everything: a new run folder becomes ``latest``."""
+        if self.new_run:
+            update_latest_link(self.path.parent, self.path)
 
     def discard(self) -> None:
         """After a failure: remove what this run created if it is still empty."""
         if self.created_from is not None:
             discard_run_dir(self.path, up_to=self.created_from)
+
+    def abandon(self) -> str:
+        """After an interrupt: remove the folders this run created, with what it wrote so far
+        (an unfinished run); a folder that existed before keeps its files. Returns what was
+        done, for the message."""
+        if self.created_from is None:
+            return f"{self.path} keeps the files written so far (no summary of this run)"
+        shutil.rmtree(self.created_from, ignore_errors=True)
+        return f"removed the unfinished {self.path}"
