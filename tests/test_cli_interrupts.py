@@ -175,3 +175,33 @@ def test_unfinished_drive_is_named_and_overwritable(drive: Path, tmp_path: Path)
     assert len(FolderDataset(copy)) == len(FolderDataset(drive))
     assert not list(copy.glob(".*.tmp"))
     assert json.loads((copy / "meta.json").read_text())["num_frames"] == 4
+
+
+def test_localize_interrupted_while_writing(
+    drive: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runner = CliRunner()
+    mapped = runner.invoke(
+        app, ["map", str(drive), "--out", str(tmp_path / "map"), "--no-progress"]
+    )
+    assert mapped.exit_code == 0, mapped.output
+    args = ["localize", str(drive), "--map", str(tmp_path / "map"), "--particles", "20"]
+    args += ["--seeds", "1", "--no-progress"]
+    out = tmp_path / "loc"
+    done = runner.invoke(app, [*args, "--out", str(out)])
+    assert done.exit_code == 0, done.output
+    assert (out / "metrics.json").is_file()
+    import uplam.localization.plots as plots
+
+    def stop(*a, **k):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(plots, "plot_trajectories_on_map", stop)
+    again = runner.invoke(app, [*args, "--out", str(out)])
+    assert again.exit_code == 130, again.output
+    assert not (out / "metrics.json").exists() and (out / "trajectory_seed0.tum").is_file()
+    # into a new timestamped folder: nothing stays, latest unchanged
+    monkeypatch.chdir(tmp_path)
+    fresh = runner.invoke(app, args)
+    assert fresh.exit_code == 130, fresh.output
+    assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())
