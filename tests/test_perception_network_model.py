@@ -305,7 +305,7 @@ def test_checkpoint_perception_provider(tmp_path):
         resolve_perception(f"checkpoint:{tmp_path / 'nope.safetensors'}", "cpu")
 
 
-def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
+def test_train_and_infer_cli_on_mapillary_fixture(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
     from uplam.cli.app import app
@@ -358,6 +358,26 @@ def test_train_and_infer_cli_on_mapillary_fixture(tmp_path):
         assert set(np.unique(d["classes"])) <= {0, 1, 2, 3, VOID_ID}
     assert (out / "img000_uncertainty.png").is_file()
     assert json.loads((out / "index.json").read_text())["images"][0]["image"].endswith(".jpg")
+    # interrupted after the first image: that prediction stays, index.json lists it
+    import uplam.perception.prediction_io as prediction_io
+
+    save = prediction_io.save_prediction
+    saved = []
+
+    def save_once(*a, **k):
+        if saved:
+            raise KeyboardInterrupt
+        saved.append(1)
+        return save(*a, **k)
+
+    monkeypatch.setattr(prediction_io, "save_prediction", save_once)
+    infer = ["infer", str(data / "validation/images"), str(data / "training/images")]
+    infer += ["--checkpoint", str(ckpt)]
+    res = runner.invoke(app, [*infer, "--batch-size", "1", "--out", str(tmp_path / "k")])
+    assert res.exit_code == 130 and "error: interrupted; 1 of" in res.output, res.output
+    index = json.loads((tmp_path / "k/latest/index.json").read_text())
+    assert index["interrupted"] is True and len(index["images"]) == 1
+    monkeypatch.undo()
     # bad input: unknown format, missing data, corrupt checkpoint
     res = runner.invoke(app, ["train", "--data", str(data), "--format", "coco", "--out", "x"])
     assert res.exit_code == 2 and "expected one of" in res.output
