@@ -257,3 +257,73 @@ def test_an_error_that_ends_in_a_quote_keeps_it(drives, tmp_path, monkeypatch):
     result = CliRunner().invoke(app, ["map", str(a), str(b), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2
     assert result.output.strip().endswith("pip install 'uplam[dask]'"), result.output
+
+
+# interrupted and failed builds ------------------------------------------------------------
+
+
+def _in_process_scheduler(monkeypatch):
+    """``--scheduler local`` without a cluster: the build's tasks run in this process (so a
+    patched function of the build is the one they call), the CLI takes its scheduler path."""
+    from contextlib import nullcontext
+
+    import uplam.distributed.build as build_module
+    from uplam.distributed.executor import LocalExecutor
+
+    monkeypatch.setattr(
+        build_module, "connect", lambda *args, **kwargs: nullcontext(LocalExecutor())
+    )
+
+
+def _raise(exc):
+    def fail(*args, **kwargs):
+        raise exc
+
+    return fail
+
+
+def _leftovers(folder):
+    """Temporary folders of a build (the new store, the old one set aside, the scratch)."""
+    return sorted(
+        p.name for p in folder.iterdir() if p.name.startswith(".") or "partials" in p.name
+    )
+
+
+def test_an_interrupted_store_build_removes_the_store_it_created(drives, tmp_path, monkeypatch):
+    pytest.importorskip("zarr")
+    import uplam.distributed.store as store_module
+
+    a, _ = drives
+    store = tmp_path / "x.zarr"
+    args = ["map", str(a), "--out", str(tmp_path / "o"), "--store", str(store), "--no-progress"]
+    with monkeypatch.context() as m:
+        m.setattr(store_module, "finalize_store", _raise(KeyboardInterrupt()))
+        result = CliRunner().invoke(app, args)
+    assert result.exit_code != 0
+    assert not store.exists() and _leftovers(tmp_path) == []
+    # then the same command runs (nothing is in its way)
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert _leftovers(tmp_path) == []
+
+
+def test_build_map_keeps_an_overwritten_store_it_did_not_finish(drives, tmp_path, monkeypatch):
+    """Only a store at a path that did not exist is removed on failure: an existing path given
+    with overwrite=True stays (incomplete, refused on open)."""
+    pytest.importorskip("zarr")
+    import uplam.distributed.store as store_module
+    from uplam.distributed import TileStoreError, build_map
+    from uplam.distributed.store import TileStore
+
+    a, _ = drives
+    store = tmp_path / "x.zarr"
+    build_map([str(a)], UplamConfig(), store=store)
+    monkeypatch.setattr(store_module, "finalize_store", _raise(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+        build_map([str(a)], UplamConfig(), store=store, overwrite=True)
+    with pytest.raises(TileStoreError, match="incomplete"):
+        TileStore(store)
+    assert _leftovers(tmp_path) == []
+    with pytest.raises(KeyboardInterrupt):
+        build_map([str(a)], UplamConfig(), store=tmp_path / "new.zarr")
+    assert not (tmp_path / "new.zarr").exists() and _leftovers(tmp_path) == []

@@ -135,8 +135,10 @@ def build_map(
     LocalCluster of ``workers`` processes) or a scheduler address; client: an existing
     ``distributed.Client`` instead of ``scheduler``; store: a folder for the tile store
     (needed for maps larger than memory; None keeps the map in memory); overwrite: replace an
-    existing store. Raises ValueError / FileNotFoundError / ImportError on bad input before
-    any task runs.
+    existing store. A build that fails or is interrupted (KeyboardInterrupt) removes the
+    unfinished store it created at a path that did not exist before (a store it overwrote
+    stays, incomplete, and is refused on open). Raises ValueError / FileNotFoundError /
+    ImportError on bad input before any task runs.
     """
     cfg = config if config is not None else UplamConfig()
     specs = [d if isinstance(d, DriveSpec) else DriveSpec(str(d)) for d in drives]
@@ -160,18 +162,28 @@ def build_map(
         context = connect(scheduler, workers, dist.retries)
     else:
         context = nullcontext(LocalExecutor())
-    with context as executor:
-        job = _Job(executor, cfg, plan_partitions(resolved, dist.chunk_frames), progress)
-        if store is None:
-            return job.run(None, None, overwrite)
-        # partial maps go to files beside the store, so memory does not grow with the map
-        where = Path(store).expanduser().resolve()
-        # named per build: never a user's folder, never another build's scratch
-        scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
-        scratch.mkdir(parents=True)
-        try:
+    # partial maps go to files beside the store, so memory does not grow with the map
+    where = None if store is None else Path(store).expanduser().resolve()
+    existed = where is not None and (where.exists() or where.is_symlink())
+    job: _Job | None = None
+    scratch: Path | None = None
+    try:
+        with context as executor:
+            job = _Job(executor, cfg, plan_partitions(resolved, dist.chunk_frames), progress)
+            if where is None:
+                return job.run(None, None, overwrite)
+            # named per build: never a user's folder, never another build's scratch
+            scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
+            scratch.mkdir(parents=True)
             return job.run(where, scratch, overwrite)
-        finally:
+    except BaseException:
+        # a store this build created (the path did not exist) but did not finish is removed,
+        # after the cluster's workers are gone (a local cluster) or the client is closed
+        if where is not None and job is not None and job.unfinished_store and not existed:
+            shutil.rmtree(where, ignore_errors=True)
+        raise
+    finally:
+        if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
 
 
@@ -202,6 +214,8 @@ class _Job:
         self.partitions = partitions
         self.progress = progress
         self.run_id = uuid.uuid4().hex[:8]
+        # True from the tile store's creation until it is complete (see build_map's cleanup)
+        self.unfinished_store = False
         self.timings: dict[str, float] = {}
 
     def key(self, kind: str, *parts: object) -> str:
@@ -301,6 +315,7 @@ class _Job:
                 compression_level=cfg.distributed.compression_level,
                 overwrite=overwrite,
             )
+            self.unfinished_store = True
         roots = [
             self.reduce_block(
                 block,
@@ -320,6 +335,7 @@ class _Job:
         opened = in_memory = None
         if target is not None:
             opened = tile_store.finalize_store(target, results, landmarks)
+            self.unfinished_store = False
         else:
             in_memory = _assemble(results, self.grid, cfg, landmarks)
         self.timings["finalize"] = time.perf_counter() - t2
