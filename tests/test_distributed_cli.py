@@ -227,7 +227,12 @@ def test_the_run_folders_own_store_is_replaced_on_a_rerun(drives, tmp_path):
     first = CliRunner().invoke(app, args)
     second = CliRunner().invoke(app, args)
     assert first.exit_code == 0 and second.exit_code == 0, second.output
-    assert (tmp_path / "o" / "map.zarr").is_dir()
+    from uplam.distributed import TileStore
+
+    assert TileStore(tmp_path / "o" / "map.zarr").num_cells > 0
+    # the new store was built beside the old one and renamed into place: nothing else is left
+    hidden = [p.name for p in (tmp_path / "o").iterdir() if p.name.startswith(".")]
+    assert hidden == [] and not list((tmp_path / "o").glob("*partials*"))
 
 
 def test_an_in_process_rerun_removes_the_folders_old_store(drives, tmp_path):
@@ -289,6 +294,59 @@ def _leftovers(folder):
     )
 
 
+@pytest.mark.parametrize("step", ["merge_and_write", "finalize_store"])
+@pytest.mark.parametrize("exc", [KeyboardInterrupt(), OSError("No space left on device")])
+def test_a_rerun_that_does_not_finish_keeps_the_run_folders_store(
+    drives, tmp_path, monkeypatch, step, exc
+):
+    pytest.importorskip("zarr")
+    import uplam.distributed.store as store_module
+    from uplam.distributed import TileStore
+
+    _in_process_scheduler(monkeypatch)
+    a, b = drives
+    out = tmp_path / "o"
+    opts = ["--out", str(out), "--scheduler", "local", "--no-progress"]
+    first = CliRunner().invoke(app, ["map", str(a), *opts])
+    assert first.exit_code == 0, first.output
+    old_cells = TileStore(out / "map.zarr").load().raw_cells()
+    old_summary = (out / "summary.json").read_text()
+    with monkeypatch.context() as m:
+        m.setattr(store_module, step, _raise(exc))
+        broken = CliRunner().invoke(app, ["map", str(a), str(b), *opts])
+    assert broken.exit_code != 0
+    if isinstance(exc, OSError):
+        assert broken.exit_code == 2 and "No space left" in broken.output
+    # the earlier store is untouched and still the one the run folder's files describe
+    assert TileStore(out / "map.zarr").load().raw_cells().equals(old_cells)
+    assert (out / "summary.json").read_text() == old_summary
+    assert _leftovers(out) == []
+    # a rerun that finishes replaces it and leaves nothing behind
+    again = CliRunner().invoke(app, ["map", str(a), str(b), *opts])
+    assert again.exit_code == 0, again.output
+    assert _leftovers(out) == []
+    ref = _reference(drives, UplamConfig())
+    assert_same_map(ref, TileStore(out / "map.zarr").load())
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["files"]["store"] == "map.zarr" and summary["observed_cells"] == ref.num_cells
+    assert summary["store_bytes"] > 0
+
+
+def test_the_run_folders_map_zarr_is_replaced_only_if_it_is_a_tile_store(
+    drives, tmp_path, monkeypatch
+):
+    pytest.importorskip("zarr")
+    _in_process_scheduler(monkeypatch)
+    a, _ = drives
+    out = tmp_path / "o"
+    (out / "map.zarr").mkdir(parents=True)
+    (out / "map.zarr" / "mine.txt").write_text("mine")
+    result = CliRunner().invoke(app, ["map", str(a), "--out", str(out), "--scheduler", "local"])
+    assert result.exit_code == 2 and "not a uplam tile store" in result.output
+    assert (out / "map.zarr" / "mine.txt").read_text() == "mine"
+    assert _leftovers(out) == []
+
+
 def test_an_interrupted_store_build_removes_the_store_it_created(drives, tmp_path, monkeypatch):
     pytest.importorskip("zarr")
     import uplam.distributed.store as store_module
@@ -305,6 +363,22 @@ def test_an_interrupted_store_build_removes_the_store_it_created(drives, tmp_pat
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 0, again.output
     assert _leftovers(tmp_path) == []
+
+
+def test_an_unfinished_store_is_named_as_such_and_kept(drives, tmp_path):
+    pytest.importorskip("zarr")
+    from uplam.distributed.partial import GridSpec
+    from uplam.distributed.store import create_store
+
+    a, _ = drives
+    cfg = UplamConfig()
+    store = tmp_path / "x.zarr"  # as a build killed outright (SIGKILL) leaves it
+    create_store(store, GridSpec.from_config(cfg), cfg.taxonomy(), None)
+    args = ["map", str(a), "--out", str(tmp_path / "o"), "--store", str(store)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2
+    assert f"--store: {store} is an unfinished tile store (an interrupted build?)" in result.output
+    assert (store / "zarr.json").is_file()  # a user's path is never deleted
 
 
 def test_build_map_keeps_an_overwritten_store_it_did_not_finish(drives, tmp_path, monkeypatch):
@@ -327,3 +401,24 @@ def test_build_map_keeps_an_overwritten_store_it_did_not_finish(drives, tmp_path
     with pytest.raises(KeyboardInterrupt):
         build_map([str(a)], UplamConfig(), store=tmp_path / "new.zarr")
     assert not (tmp_path / "new.zarr").exists() and _leftovers(tmp_path) == []
+
+
+def test_an_interrupt_on_a_local_cluster_keeps_the_run_folders_store(drives, tmp_path, monkeypatch):
+    """As above with the workers in their own processes: the client is interrupted after they
+    wrote every block; the cluster closes, the new store is removed, the old one stays."""
+    pytest.importorskip("distributed")
+    pytest.importorskip("zarr")
+    import uplam.distributed.store as store_module
+    from uplam.distributed import TileStore
+
+    a, b = drives
+    out = tmp_path / "o"
+    opts = ["--out", str(out), "--scheduler", "local", "--workers", "1", "--no-progress"]
+    first = CliRunner().invoke(app, ["map", str(a), *opts])
+    assert first.exit_code == 0, first.output
+    old_cells = TileStore(out / "map.zarr").load().raw_cells()
+    monkeypatch.setattr(store_module, "finalize_store", _raise(KeyboardInterrupt()))
+    broken = CliRunner().invoke(app, ["map", str(a), str(b), *opts])
+    assert broken.exit_code != 0
+    assert TileStore(out / "map.zarr").load().raw_cells().equals(old_cells)
+    assert _leftovers(out) == []

@@ -6,10 +6,16 @@ Outputs in the run folder: ``map.zarr`` (the tile store; with a scheduler or ``-
 ``map.npz`` and the image exports when the map has at most ``NPZ_MAX_CELLS`` cells (larger
 maps are queried window by window from the store), ``landmarks.csv``, ``frames.csv`` (one row
 per frame, with a ``drive`` column), ``config.yaml`` and ``summary.json``.
+
+A rerun into the same folder builds its ``map.zarr`` in a hidden folder beside the old one
+(``.map.zarr.new-*``) and puts it in place only once it is complete: a build that fails or is
+interrupted leaves the earlier store (and the files describing it) as they were. ``--store``
+names a new path; an existing one is refused, never replaced.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -35,20 +41,81 @@ def _message(exc: BaseException) -> str:
     return str(exc)
 
 
+def _store_header(path: Path) -> dict[str, Any] | None:
+    """The ``uplam`` attribute of the tile store at ``path`` (complete or not), or None when
+    ``path`` is not a uplam tile store (missing, another kind of folder, unreadable)."""
+    from uplam.distributed.store import STORE_FORMAT
+
+    try:
+        header = json.loads((path / "zarr.json").read_text(encoding="utf-8"))["attributes"]
+        header = header["uplam"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if isinstance(header, dict) and header.get("format") == STORE_FORMAT:
+        return header
+    return None
+
+
 def _remove_stale_store(path: Path) -> None:
     """An earlier run's tile store in the run folder, which this run did not rewrite: removed,
     so that the folder holds one map. Only a folder that is a uplam tile store is touched."""
     import shutil
 
-    from uplam.distributed.store import STORE_FORMAT
-
-    meta = path / "zarr.json"
-    try:
-        header = json.loads(meta.read_text(encoding="utf-8"))["attributes"]["uplam"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return
-    if isinstance(header, dict) and header.get("format") == STORE_FORMAT:
+    if _store_header(path) is not None:
         shutil.rmtree(path)
+
+
+def _refuse_existing_store(path: Path) -> None:
+    """``--store PATH`` names a new folder: an existing one is never replaced (an unfinished
+    tile store, which an interrupted build leaves when it cannot remove it, named as such)."""
+    if not (path.exists() or path.is_symlink()):
+        return
+    header = _store_header(path)
+    if header is not None and header.get("complete") is not True:
+        raise _fail(
+            f"--store: {path} is an unfinished tile store (an interrupted build?); remove it "
+            "or choose another path"
+        )
+    raise _fail(f"--store: {path} already exists; remove it or choose another path")
+
+
+def _replaceable(path: Path) -> bool:
+    """Whether the run folder's ``map.zarr`` may be replaced: nothing there, or a folder
+    that is a uplam tile store (never a link, never anything else)."""
+    if not (path.exists() or path.is_symlink()):
+        return True
+    return not path.is_symlink() and _store_header(path) is not None
+
+
+def _new_store_path(final: Path) -> Path:
+    """A hidden folder beside ``final``, unique to this build, for the new store until it is
+    complete (``final``, an earlier run's store, stays as it is until then)."""
+    import os
+    import uuid
+
+    return final.with_name(f".{final.name}.new-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def _put_in_place(new: Path, final: Path) -> None:
+    """Replace ``final`` (an earlier run's tile store, or nothing) by the complete store
+    ``new``: the old one is renamed aside, the new one renamed to ``final``, then the old one
+    deleted. Anything at ``final`` that is not a uplam tile store is left alone (refused)."""
+    import shutil
+
+    if not _replaceable(final):
+        raise FileExistsError(f"{final}: not a uplam tile store; remove it or choose another --out")
+    old = None
+    if final.exists():
+        old = new.with_name(new.name.replace(".new-", ".old-", 1))
+        final.rename(old)
+    try:
+        new.rename(final)
+    except BaseException:
+        if old is not None and not final.exists():
+            old.rename(final)  # the earlier store back in place
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def fleet_map(
@@ -117,24 +184,43 @@ def fleet_map(
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(_message(exc)) from None
 
+    import shutil
+
     store_path = store
-    if store_path is not None and Path(store_path).exists():
-        raise _fail(f"--store: {store_path} already exists; remove it or choose another path")
-    if store_path is None and scheduler is not None:
-        store_path = run_dir / "map.zarr"  # the run folder's own: a rerun replaces it
+    final_path = None
+    if store_path is not None:
+        _refuse_existing_store(Path(store_path))
+    elif scheduler is not None:
+        # the run folder's own store: a rerun replaces it, but only once the new one is
+        # complete (built beside it; a failed or interrupted build leaves the old one as it is)
+        final_path = run_dir / "map.zarr"
+        if not _replaceable(final_path):
+            raise _fail(f"{final_path}: not a uplam tile store; remove it or choose another --out")
+        store_path = _new_store_path(final_path)
     try:
-        result = build_map(
-            specs,
-            cfg,
-            scheduler=scheduler,
-            workers=workers,
-            store=store_path,
-            registry=registry,
-            progress=progress,
-            overwrite=store is None,
-        )
+        try:
+            result = build_map(
+                specs,
+                cfg,
+                scheduler=scheduler,
+                workers=workers,
+                store=store_path,
+                registry=registry,
+                progress=progress,
+            )
+            if final_path is not None and store_path is not None:
+                _put_in_place(Path(store_path), final_path)
+        except BaseException:
+            if final_path is not None and store_path is not None:
+                shutil.rmtree(store_path, ignore_errors=True)
+            raise
     except (KeyError, ValueError, FileNotFoundError, FileExistsError, ImportError, OSError) as exc:
         raise _fail(_message(exc)) from None
+    if final_path is not None and result.store is not None:
+        from uplam.distributed.store import TileStore
+
+        # the build's store object reads the folder it was built in: open the final one
+        result = dataclasses.replace(result, store=TileStore(final_path))
 
     files: dict[str, Path] = {}
     if result.store is None:
