@@ -422,3 +422,18 @@ def test_an_interrupt_on_a_local_cluster_keeps_the_run_folders_store(drives, tmp
     assert broken.exit_code != 0
     assert TileStore(out / "map.zarr").load().raw_cells().equals(old_cells)
     assert _leftovers(out) == []
+
+
+def test_a_rerun_leaves_no_summary_of_another_map(drives, tmp_path):
+    """A single-drive run's metrics.json (the partitioned build does not score) and the old
+    summary go before the rerun writes: the folder then describes the new map only."""
+    a, b = drives
+    out = tmp_path / "o"
+    single = CliRunner().invoke(app, ["map", str(a), "--out", str(out), "--no-progress"])
+    assert single.exit_code == 0, single.output
+    (out / "metrics.json").write_text('{"mapping": "of the single drive"}\n')
+    rerun = CliRunner().invoke(app, ["map", str(a), str(b), "--out", str(out), "--no-progress"])
+    assert rerun.exit_code == 0, rerun.output
+    assert not (out / "metrics.json").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["datasets"] == [str(a), str(b)]

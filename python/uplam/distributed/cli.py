@@ -208,6 +208,10 @@ def fleet_map(
                 registry=registry,
                 progress=progress,
             )
+            # before the folder's first new file: an earlier run's summary (and a single-drive
+            # run's metrics.json, which this build does not write) would describe other files
+            for marker in ("summary.json", "metrics.json"):
+                (run_dir / marker).unlink(missing_ok=True)
             if final_path is not None and store_path is not None:
                 _put_in_place(Path(store_path), final_path)
         except BaseException:
