@@ -358,7 +358,7 @@ impl PanopticGrid {
         };
         let order = &order;
         let offsets = &offsets;
-        let work: Vec<(&mut Tile, &[(u32, u32)])> = self
+        let mut work: Vec<(&mut Tile, &[(u32, u32)])> = self
             .tiles
             .iter_mut()
             .enumerate()
@@ -367,6 +367,10 @@ impl PanopticGrid {
                 (g != INVALID).then(|| (tile, &order[offsets[g as usize]..offsets[g as usize + 1]]))
             })
             .collect();
+        // the tiles with the most points first: the pool's last tasks are then small ones
+        work.sort_by_cached_key(|(_, runs)| {
+            std::cmp::Reverse(runs.iter().map(|&(_, len)| u64::from(len)).sum::<u64>())
+        });
         let stats = work
             .into_par_iter()
             .map_init(
