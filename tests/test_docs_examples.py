@@ -19,7 +19,7 @@ import os
 import re
 import shlex
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -80,7 +80,6 @@ class Example:
     prelude: Callable[[Namespace, Path], None] | None = None
     check: Callable[[Namespace], None] | None = None
     main: bool = False  # run with __name__ == "__main__" (the block guards its work with it)
-    notes: str = field(default="", compare=False)
 
 
 # ---- preludes: the names a block takes from its context ---------------------------------
@@ -235,12 +234,7 @@ SMALL_DRIVE = ("SyntheticDrive(seed=0)", "SyntheticDrive(small_config(seed=0, fr
 IN_PROCESS = ('scheduler="local",', "scheduler=None,")
 
 EXAMPLES = [
-    Example(
-        "README.md",
-        "from pathlib import Path",
-        needs=("rich",),
-        notes="the quick demo (about 12 s)",
-    ),
+    Example("README.md", "from pathlib import Path", needs=("rich",)),  # the quick demo, ~12 s
     Example("README.md", "import numpy as np", check=_check_api_basics),
     Example(
         "README.md",

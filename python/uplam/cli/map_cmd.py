@@ -169,6 +169,17 @@ def _write_map_images(panoptic_map: Any, run_dir: Path, method: str, ros: Any) -
     return files
 
 
+def window_summary(window: Any) -> dict[str, Any]:
+    """A map window as summary.json records it (cells ix0.., iy0.., size, cell edge in m)."""
+    return {
+        "ix0": window.ix0,
+        "iy0": window.iy0,
+        "nx": window.nx,
+        "ny": window.ny,
+        "resolution_m": window.resolution,
+    }
+
+
 def _write_tables(
     run_dir: Path, landmark_source: Any, frames_csv: str, cfg: Any
 ) -> dict[str, Path]:
@@ -408,13 +419,7 @@ def map_command(
             if panoptic_map.num_cells
             else None,
             "landmarks": len(panoptic_map.landmarks),
-            "window": {
-                "ix0": window.ix0,
-                "iy0": window.iy0,
-                "nx": window.nx,
-                "ny": window.ny,
-                "resolution_m": window.resolution,
-            },
+            "window": window_summary(window),
             "elapsed_s": round(elapsed, 3),
             "files": {k: v.name for k, v in files.items()},
         }

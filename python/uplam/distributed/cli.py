@@ -135,7 +135,13 @@ def fleet_map(
     progress: bool = True,
 ) -> None:
     """Build one map of ``datasets`` and write the run folder (see the module docstring)."""
-    from uplam.cli.map_cmd import IMAGE_NAMES, _remove_stale, _write_map_images, _write_tables
+    from uplam.cli.map_cmd import (
+        IMAGE_NAMES,
+        _remove_stale,
+        _write_map_images,
+        _write_tables,
+        window_summary,
+    )
     from uplam.data.dataset import check_taxonomy
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
@@ -267,13 +273,7 @@ def fleet_map(
         "observed_cells": num_cells,
         "tiles": built.num_tiles,
         "landmarks": len(result.landmarks),
-        "window": {
-            "ix0": window.ix0,
-            "iy0": window.iy0,
-            "nx": window.nx,
-            "ny": window.ny,
-            "resolution_m": window.resolution,
-        },
+        "window": window_summary(window),
         "elapsed_s": {k: round(v, 3) for k, v in result.timings_s.items()},
         # names inside the run folder; a store elsewhere (--store) by its absolute path
         "files": {
