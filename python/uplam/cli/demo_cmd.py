@@ -40,7 +40,7 @@ def demo(
     Generates the synthetic drive and a second pass through the same town, builds the map
     with all three aggregators, evaluates it, runs the localization ablations over seeds, and
     writes report.md, metrics.json, details.json, figures and the resolved config."""
-    from uplam.cli.interrupts import abandon_on_interrupt
+    from uplam.cli.interrupts import abandon_unfinished
     from uplam.demo import demo_config, print_tables, run_demo, write_outputs
     from uplam.io.results import OutputFolderError, RunFolder, check_output_dir
 
@@ -66,7 +66,7 @@ def demo(
     except OutputFolderError as exc:
         typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=1) from None
-    with abandon_on_interrupt(folder):
+    with abandon_unfinished(folder):
         folder.begin_writing("report.md", "metrics.json", "details.json")
         metrics, details = write_outputs(result, folder.path, quick=quick, command=command)
         folder.complete()

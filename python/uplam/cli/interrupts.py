@@ -1,5 +1,6 @@
 """Ctrl-C and SIGTERM in the CLI: one line on stderr, exit status 130 / 143, and an unfinished
-run folder taken back (its files are each written atomically, so nothing half-written stays).
+run folder taken back (its files are each written atomically, so nothing half-written stays);
+the same clean-up when writing the outputs fails (a full disk).
 
 SIGTERM (``kill``, a batch system's time limit) is turned into :class:`Terminated`, a
 ``KeyboardInterrupt``, in the main thread: the ``finally`` blocks and the atomic writes' clean-up
@@ -61,10 +62,16 @@ def interruptible(command: F) -> F:
 
 
 @contextmanager
-def abandon_on_interrupt(folder: RunFolder) -> Iterator[None]:
-    """An interrupt inside the block takes back the unfinished ``folder``
-    (:meth:`RunFolder.abandon`) and goes on with a note of what was done."""
+def abandon_unfinished(folder: RunFolder) -> Iterator[None]:
+    """An interrupt or an OS error (a full disk, no permission) inside the block takes back
+    the unfinished ``folder`` (:meth:`RunFolder.abandon`). An interrupt goes on with a note of
+    what was done; an OS error ends the command with one ``error:`` line and exit status 1."""
     try:
         yield
     except KeyboardInterrupt as exc:
         raise type(exc)(folder.abandon()) from None
+    except OSError as exc:
+        note = folder.abandon()
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(f"error: {where}{exc.strerror or exc}; {note}", err=True)
+        raise typer.Exit(code=1) from None

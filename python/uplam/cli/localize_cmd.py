@@ -100,7 +100,7 @@ def localize(
     Writes per run folder, per seed, the trajectory (TUM, KITTI, .npy) and the per-frame
     errors (CSV); metrics.json, config.yaml, an error plot (errors.png) and the map with the
     trajectories (trajectory.png)."""
-    from uplam.cli.interrupts import abandon_on_interrupt
+    from uplam.cli.interrupts import abandon_unfinished
     from uplam.data.dataset import check_taxonomy
     from uplam.data.registry import DataloaderRegistry
     from uplam.io.results import OutputFolderError, RunFolder, check_output_dir
@@ -174,7 +174,7 @@ def localize(
         folder = RunFolder.open(out, cfg.run.results_dir)
     except OutputFolderError as exc:
         raise refused(exc) from None
-    with abandon_on_interrupt(folder):
+    with abandon_unfinished(folder):
         folder.begin_writing("metrics.json")
         _write_outputs(
             folder.path, runs, cfg, dataset, map_dir, global_map, odometry, reference_spec
@@ -346,7 +346,10 @@ def _open_global_map(
         if gt is None:
             raise ValueError("the dataset has no ground-truth map; pass --map MAPDIR")
         return GlobalMap.from_ground_truth(gt, cfg.taxonomy().num_classes)
-    path = Path(map_dir)
+    from uplam.io.results import follow_latest
+
+    # results/latest: a link, or on file systems without links a text file naming the run
+    path = follow_latest(map_dir)
     if path.is_dir() and not (path / MAP_FILE).exists():
         store = path / STORE_DIR if (path / STORE_DIR).is_dir() else path
         if (store / "zarr.json").exists():

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from uplam.cli.interrupts import abandon_on_interrupt
+from uplam.cli.interrupts import abandon_unfinished
 from uplam.cli.options import ConfigFileOption, OverridesOption, check_device_name, error_text
 
 METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax or latest."
@@ -299,7 +299,7 @@ def map_command(
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
         try:
-            with abandon_on_interrupt(fleet_folder):
+            with abandon_unfinished(fleet_folder):
                 fleet_map(
                     datasets,
                     run_dir=fleet_folder.path,
@@ -348,7 +348,7 @@ def map_command(
         folder = RunFolder.open(out, cfg.run.results_dir)
     except OutputFolderError as exc:
         raise _fail(f"--out: {exc}") from None
-    with abandon_on_interrupt(folder):
+    with abandon_unfinished(folder):
         run_dir = folder.path
         try:
             if kind == "dataset" and gt_poses(ds) is None:

@@ -83,6 +83,7 @@ def simulate(
         )
         raise typer.Exit(code=2)
     try:
+        out = out.expanduser()  # --out=~/drive reaches no shell expansion
         check_drive_folder(out, overwrite=overwrite)  # before the town is generated
     except (FileExistsError, OSError) as exc:
         typer.echo(f"error: --out: {exc}", err=True)
@@ -124,5 +125,13 @@ def simulate(
         unfinished = Path(out).is_dir() and any(Path(out).iterdir())
         note = f"{out} is an unfinished drive (no meta.json); --overwrite replaces it"
         raise type(exc)(*([note] if unfinished else [])) from None
+    except OSError as exc:  # a full disk
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(
+            f"error: {where}{exc.strerror or exc}; {out} is an unfinished drive (no "
+            "meta.json): --overwrite replaces it",
+            err=True,
+        )
+        raise typer.Exit(code=1) from None
     cfg.save_yaml(Path(out) / "config.yaml")
     typer.echo(f"wrote {out} ({len(drive)} frames) in {time.perf_counter() - t0:.1f} s")

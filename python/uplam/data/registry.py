@@ -103,6 +103,7 @@ class DataloaderRegistry:
         )
 
     def open(self, path: str | Path, name: str | None = None, **options: Any) -> Dataset:
-        """Open ``path`` with the named loader, or the guessed one."""
+        """Open ``path`` (a leading ``~`` expanded) with the named loader, or the guessed one."""
+        path = Path(path).expanduser()
         loader = self.get(name if name is not None else self.guess(path))
-        return loader(Path(path), **options)
+        return loader(path, **options)

@@ -54,6 +54,7 @@ from uplam.data import (
 from uplam.geometry import GridWindow
 from uplam.io import atomic_write_bytes, atomic_write_text
 from uplam.io.npz import NpzError, read_npz
+from uplam.io.results import OutputFolderError, check_output_dir
 
 FORMAT_NAME = "uplam-drive"
 FORMAT_VERSION = 1
@@ -232,6 +233,10 @@ def check_drive_folder(out: str | Path, *, overwrite: bool = False) -> bool:
     folder = Path(out)
     if folder.exists() and not folder.is_dir():
         raise FileExistsError(f"{folder}: exists and is not a folder")
+    try:
+        check_output_dir(folder)  # a folder that cannot be written in fails now, not later
+    except OutputFolderError as exc:
+        raise PermissionError(str(exc)) from None
     if folder.exists() and any(folder.iterdir()):
         unfinished = is_unfinished_drive(folder)
         is_drive = unfinished or FolderDataset.detect(folder)
@@ -627,6 +632,8 @@ class FolderDataset:
             raw = path.read_bytes()
         except FileNotFoundError:
             raise DriveFormatError(f"{path}: file is missing") from None
+        except OSError as exc:
+            raise DriveFormatError(f"{path}: cannot be read ({exc.strerror or exc})") from None
         row = self.lidar_dtype.itemsize * len(self.lidar_columns)
         if len(raw) % row:
             raise DriveFormatError(

@@ -413,9 +413,10 @@ def write_outputs(
     metrics = build_metrics(result)
     details = build_details(result)
     result.config.save_yaml(out / "config.yaml")
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    atomic_write_text(out / "details.json", json.dumps(details, indent=2) + "\n")
     write_figures(result, out)
+    atomic_write_text(out / "details.json", json.dumps(details, indent=2) + "\n")
+    # the summaries last: a run that stops part-way leaves none beside other figures
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     atomic_write_text(
         out / "report.md", render_report(result, metrics, details, quick=quick, command=command)
     )

@@ -37,6 +37,16 @@ class NpzError(ValueError):
     """An ``.npz`` archive is missing, not a ZIP file, or has an unreadable member."""
 
 
+def check_readable(path: Path, error: type[Exception]) -> None:
+    """Raise ``error`` naming ``path`` and the reason when the file cannot be opened (no
+    permission, a folder): ``zipfile.is_zipfile`` would report such a file as no ZIP file."""
+    try:
+        with open(path, "rb"):
+            pass
+    except OSError as exc:
+        raise error(f"{path}: cannot be read ({exc.strerror or exc})") from None
+
+
 def read_npz(
     path: str | Path,
     names: Iterable[str] | None = None,
@@ -51,6 +61,7 @@ def read_npz(
     p = Path(path)
     if not p.is_file():
         raise NpzError(f"{p}: file is missing")
+    check_readable(p, NpzError)
     try:
         if not zipfile.is_zipfile(p):
             # np.load would try it as a pickle and suggest allow_pickle=True

@@ -9,32 +9,58 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
+from uplam.io.atomic import atomic_write_text
+
 
 class OutputFolderError(ValueError):
     """An output folder cannot be created or used (a file is in the way, no permission)."""
 
 
+def output_path(path: str | Path) -> Path:
+    """``path`` with a leading ``~`` expanded (``--out=~/runs`` reaches no shell expansion;
+    a folder literally named ``~`` is never what was meant)."""
+    return Path(path).expanduser()
+
+
+def _not_a_writable_folder(folder: Path) -> str | None:
+    """Why the existing ``folder`` cannot take output files (None: it can)."""
+    if folder.is_symlink() and not folder.exists():
+        return "a broken symbolic link"
+    if not folder.is_dir():
+        return "exists and is not a folder"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return "no permission to write in this folder"
+    return None
+
+
 def prepare_output_dir(path: str | Path) -> Path:
     """Create the output folder ``path`` (and its parents) if needed; raises
-    :class:`OutputFolderError` naming it when a file is in the way or it cannot be created."""
-    folder = Path(path)
+    :class:`OutputFolderError` naming it when a file is in the way, it cannot be created or
+    it cannot be written in."""
+    folder = output_path(path)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except FileExistsError:
-        raise OutputFolderError(f"{folder}: exists and is not a folder") from None
+        why = _not_a_writable_folder(folder) or "exists and is not a folder"
+        raise OutputFolderError(f"{folder}: {why}") from None
     except OSError as exc:
         reason = exc.strerror or str(exc)
         raise OutputFolderError(f"{folder}: cannot create this folder ({reason})") from None
+    problem = _not_a_writable_folder(folder)
+    if problem is not None:
+        raise OutputFolderError(f"{folder}: {problem}")
     return folder
 
 
 def check_output_dir(path: str | Path) -> Path:
-    """Check, without creating anything, that ``path`` is a folder or can be created as one;
-    raises :class:`OutputFolderError` naming it otherwise (checked before a long run)."""
-    folder = Path(path)
-    if folder.exists():
-        if not folder.is_dir():
-            raise OutputFolderError(f"{folder}: exists and is not a folder")
+    """Check, without creating anything, that ``path`` is a folder that can be written in or
+    can be created as one; raises :class:`OutputFolderError` naming it otherwise (checked
+    before a long run)."""
+    folder = output_path(path)
+    if folder.exists() or folder.is_symlink():
+        why = _not_a_writable_folder(folder)
+        if why is not None:
+            raise OutputFolderError(f"{folder}: {why}")
         return folder
     parent = folder.absolute().parent
     while not parent.exists():
@@ -134,10 +160,27 @@ def update_latest_link(root: Path, run: Path) -> None:
         # File systems without symlinks get a text file naming the run instead.
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
-        if link.is_symlink() or link.is_file():
+        if link.is_symlink():
             link.unlink()
-        if not link.exists():
-            link.write_text(run.name + "\n", encoding="utf-8")
+        if not link.exists() or link.is_file():
+            atomic_write_text(link, run.name + "\n")
+
+
+def follow_latest(path: str | Path) -> Path:
+    """``path``, or the run folder it names when it is the text file that stands for
+    ``latest`` where symbolic links cannot be made (:func:`update_latest_link`)."""
+    p = Path(path).expanduser()
+    if p.name != "latest" or p.is_symlink() or not p.is_file():
+        return p
+    try:
+        if p.stat().st_size > 4096:
+            return p
+        name = p.read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError):
+        return p
+    target = p.parent / name
+    ok = name and "/" not in name and "\\" not in name and _run_key(name) is not None
+    return target if ok and target.is_dir() else p
 
 
 @dataclass(frozen=True)
@@ -159,7 +202,7 @@ class RunFolder:
         if out is None:
             run = create_run_dir(results_root, link_latest=False)
             return cls(run, run, new_run=True)
-        created_from = first_missing_folder(out)
+        created_from = first_missing_folder(output_path(out))
         return cls(prepare_output_dir(out), created_from)
 
     def begin_writing(self, *markers: str) -> None:

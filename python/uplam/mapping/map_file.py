@@ -29,7 +29,7 @@ import numpy as np
 from uplam import __version__
 from uplam.classes import ClassTaxonomy
 from uplam.io.atomic import atomic_write
-from uplam.io.npz import NPZ_READ_ERRORS, NpzError, read_npz
+from uplam.io.npz import NPZ_READ_ERRORS, NpzError, check_readable, read_npz
 from uplam.mapping.landmarks import LandmarkData
 from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
 from uplam.mapping.quantization import (
@@ -150,6 +150,7 @@ def read_header(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise MapFormatError(f"{p}: no such map file")
+    check_readable(p, MapFormatError)
     try:
         with zipfile.ZipFile(p) as zf:
             size = zf.getinfo(HEADER_NAME).file_size
