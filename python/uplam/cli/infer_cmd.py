@@ -91,6 +91,11 @@ def infer(
         discard_run_dir(run_dir)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
+    except OSError as exc:  # a full disk while writing a prediction
+        discard_run_dir(run_dir)  # only if it is still empty
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(f"error: {where}{exc.strerror or exc} after {len(index)} predictions", err=True)
+        raise typer.Exit(code=1) from None
     except KeyboardInterrupt as exc:
         # the predictions written so far stay, listed in index.json
         _write_index(run_dir, checkpoint, segmenter.taxonomy.names, index, interrupted=True)

@@ -95,6 +95,11 @@ def train(
         discard_run_dir(run_dir)
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from None
+    except OSError as exc:  # a full disk while writing a checkpoint
+        discard_run_dir(run_dir)  # only if it is still empty
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
+        raise typer.Exit(code=1) from None
     except KeyboardInterrupt as exc:
         # the run folder stays: its checkpoints resume the training
         discard_run_dir(run_dir)  # only if it is still empty
