@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -59,8 +62,6 @@ def _store_header(path: Path) -> dict[str, Any] | None:
 def _remove_stale_store(path: Path) -> None:
     """An earlier run's tile store in the run folder, which this run did not rewrite: removed,
     so that the folder holds one map. Only a folder that is a uplam tile store is touched."""
-    import shutil
-
     if _store_header(path) is not None:
         shutil.rmtree(path)
 
@@ -90,9 +91,6 @@ def _replaceable(path: Path) -> bool:
 def _new_store_path(final: Path) -> Path:
     """A hidden folder beside ``final``, unique to this build, for the new store until it is
     complete (``final``, an earlier run's store, stays as it is until then)."""
-    import os
-    import uuid
-
     return final.with_name(f".{final.name}.new-{os.getpid()}-{uuid.uuid4().hex[:8]}")
 
 
@@ -100,8 +98,6 @@ def _put_in_place(new: Path, final: Path) -> None:
     """Replace ``final`` (an earlier run's tile store, or nothing) by the complete store
     ``new``: the old one is renamed aside, the new one renamed to ``final``, then the old one
     deleted. Anything at ``final`` that is not a uplam tile store is left alone (refused)."""
-    import shutil
-
     if not _replaceable(final):
         raise FileExistsError(f"{final}: not a uplam tile store; remove it or choose another --out")
     old = None
@@ -189,8 +185,6 @@ def fleet_map(
             )
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(_message(exc)) from None
-
-    import shutil
 
     store_path = store
     final_path = None
