@@ -222,6 +222,20 @@ def test_uece_edges():
         uece(np.array([1.5]), np.array([True]))
 
 
+def test_cells_without_a_class_are_left_out_of_the_calibration():
+    """Hand-made layers may count a cell that carries no class (VOID_ID): like a "no class"
+    pixel of the perception metrics it is in no uncertainty bin (it was scored right)."""
+    gt = toy_ground_truth()
+    layers = perfect_layers(gt)
+    layers.uncertainty[:5] = 0.95  # 150 right cells that claim u = 0.95
+    before = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+    layers.counts[18, :] = 1  # 30 void-ground-truth cells "observed", class VOID_ID, u = 1
+    after = evaluate_map(layers, gt.window, gt.landmarks, gt, PAPER_TAXONOMY)
+    assert after.calibration.counts.sum() == before.calibration.counts.sum()
+    assert after.to_dict()["uece"] == before.to_dict()["uece"]
+    assert after.semantic.miou == before.semantic.miou
+
+
 def test_empty_classes_are_nan_and_left_out_of_miou():
     pred = np.zeros((3, 3), np.uint8)
     s = semantic_iou(pred, pred, np.ones((3, 3), bool), 4)

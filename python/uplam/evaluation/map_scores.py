@@ -4,9 +4,12 @@ Evaluated cells: observed in the map (count > 0) and known in the ground truth. 
 void (``VOID_ID``, labelled background such as sidewalks) is part of that set, so a class
 predicted there is a false positive; ground-truth cells the map never observed are not counted
 (mapping coverage is a separate question from mapping accuracy). Thing instances (PQ) are
-compared on the ground-truth window; a ground-truth instance is evaluated when it lies within
-``coverage_margin_m`` of an evaluated cell, so landmarks the drive never came near do not count
-as misses. Landmark centers are matched one-to-one per class within ``center_gate_m``.
+compared on the ground-truth window; a ground-truth instance is evaluated when one of its cells
+lies within ``ceil(coverage_margin_m / resolution)`` cells of an evaluated cell along each axis
+(a square: the margin along the axes, up to 1.41 times it diagonally), so landmarks the drive
+never came near do not count as misses. uECE and the calibration curve cover the evaluated
+cells that carry a class. Landmark centers are matched one-to-one per class within
+``center_gate_m``.
 """
 
 from __future__ import annotations
@@ -187,8 +190,11 @@ def evaluate_map(
 
     semantic = semantic_iou(classes, ground_truth.classes, evaluate, taxonomy.num_classes)
 
-    correct = classes[evaluate] == ground_truth.classes[evaluate]
-    u = np.clip(uncertainty[evaluate].astype(np.float64), 0.0, 1.0)
+    # calibration over the cells that carry a class (an observed cell always does; hand-made
+    # layers may hold VOID_ID), as the per-pixel evaluator leaves "no class" pixels out
+    calibrated = evaluate & (classes != VOID_ID)
+    correct = classes[calibrated] == ground_truth.classes[calibrated]
+    u = np.clip(uncertainty[calibrated].astype(np.float64), 0.0, 1.0)
     curve = calibration_curve(u, correct, uece_bins)
 
     radius = max(0, int(np.ceil(coverage_margin_m / gw.resolution)))
