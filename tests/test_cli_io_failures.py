@@ -185,3 +185,20 @@ def test_a_tilde_in_out_is_the_home_folder(tmp_path: Path, monkeypatch: pytest.M
     assert not (tmp_path / "~").exists()
     folder.abandon()
     assert not (tmp_path / "home").exists()  # what it created, up to the first existing parent
+
+
+def test_a_tilde_in_drive_paths_of_several_drives(
+    drive: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+
+    home = tmp_path / "home"
+    home.mkdir()
+    shutil.copytree(drive, home / "d1")
+    shutil.copytree(drive, home / "d2")
+    monkeypatch.setenv("HOME", str(home))
+    result = CliRunner().invoke(
+        app, ["map", "~/d1", "~/d2", "--out", "~/both", "--no-progress"], catch_exceptions=False
+    )
+    assert result.exit_code == 0, result.output
+    assert (home / "both" / "summary.json").is_file()

@@ -163,7 +163,8 @@ def test_missing_poses_fail_clearly(tmp_path, monkeypatch):
     # TinyDrive frames carry no pose; with gt_poses taken away there is none at all
     monkeypatch.setattr(TinyDriveLoader, "__init__", _no_gt_poses_init(TinyDriveLoader.__init__))
     result = CliRunner().invoke(app, ["map", str(path), str(other), "--out", str(tmp_path / "o")])
-    assert result.exit_code == 2
+    # found by the build's tasks, as the single-drive path finds it in its frame loop: exit 1
+    assert result.exit_code == 1
     assert "no pose_world_vehicle" in result.output
     twice = CliRunner().invoke(app, ["map", str(path), str(path), "--out", str(tmp_path / "o")])
     assert twice.exit_code == 2 and "would be counted twice" in twice.output
@@ -316,7 +317,7 @@ def test_a_rerun_that_does_not_finish_keeps_the_run_folders_store(
         broken = CliRunner().invoke(app, ["map", str(a), str(b), *opts])
     assert broken.exit_code != 0
     if isinstance(exc, OSError):
-        assert broken.exit_code == 2 and "No space left" in broken.output
+        assert broken.exit_code == 1 and "No space left" in broken.output  # part-way
     # the earlier store is untouched and still the one the run folder's files describe
     assert TileStore(out / "map.zarr").load().raw_cells().equals(old_cells)
     assert (out / "summary.json").read_text() == old_summary

@@ -317,7 +317,7 @@ def map_command(
                 )
         except typer.Exit as exc:
             if exc.exit_code:
-                fleet_folder.discard()
+                fleet_folder.abandon()
             raise
         fleet_folder.complete()
         return
@@ -356,7 +356,7 @@ def map_command(
             else:
                 pose_table = resolve_poses(poses, ds, run_dir, progress=progress)
         except (ValueError, FileNotFoundError, ImportError) as exc:
-            folder.discard()
+            folder.abandon()
             raise _fail(error_text(exc)) from None
 
         builder = MapBuilder(cfg)
@@ -381,7 +381,7 @@ def map_command(
                 bar.set_postfix(points=report.integrated, cells=builder.num_cells, refresh=False)
         except ValueError as exc:
             bar.close()
-            folder.discard()
+            folder.abandon()
             text = str(exc) if str(exc).startswith(f"frame {i}") else f"frame {i}: {exc}"
             raise _fail(f"{dataset}: {text}", code=1) from None
         bar.close()

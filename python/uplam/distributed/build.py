@@ -31,7 +31,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Sequence
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager, nullcontext, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,12 +170,16 @@ def build_map(
     try:
         with context as executor:
             job = _Job(executor, cfg, plan_partitions(resolved, dist.chunk_frames), progress)
-            if where is None:
-                return job.run(None, None, overwrite)
-            # named per build: never a user's folder, never another build's scratch
-            scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
-            scratch.mkdir(parents=True)
-            return job.run(where, scratch, overwrite)
+            try:
+                if where is None:
+                    return job.run(None, None, overwrite)
+                # named per build: never a user's folder, never another build's scratch
+                scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
+                scratch.mkdir(parents=True)
+                return job.run(where, scratch, overwrite)
+            except Exception as exc:
+                _mark_part_way(exc)
+                raise
     except BaseException:
         # a store this build created (the path did not exist) but did not finish is removed,
         # after the cluster's workers are gone (a local cluster) or the client is closed
@@ -185,6 +189,21 @@ def build_map(
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+_PART_WAY = "uplam_failed_part_way"
+
+
+def _mark_part_way(exc: BaseException) -> None:
+    """Note on ``exc`` that it came from the build's tasks, after its inputs were accepted."""
+    with suppress(AttributeError, TypeError):  # an exception type without a __dict__
+        setattr(exc, _PART_WAY, True)
+
+
+def failed_part_way(exc: BaseException) -> bool:
+    """Whether :func:`build_map` raised ``exc`` while its tasks ran (a frame it could not
+    read, a full disk), not while checking its inputs: the CLI's exit status 1, not 2."""
+    return bool(getattr(exc, _PART_WAY, False))
 
 
 def _refuse_overlapping_frames(drives: list[ResolvedDrive]) -> None:

@@ -31,9 +31,9 @@ from uplam.config import UplamConfig
 NPZ_MAX_CELLS = 1 << 25
 
 
-def _fail(message: str) -> typer.Exit:
+def _fail(message: str, code: int = 2) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
-    return typer.Exit(code=2)
+    return typer.Exit(code=code)
 
 
 def _message(exc: BaseException) -> str:
@@ -141,7 +141,7 @@ def fleet_map(
     from uplam.data.dataset import check_taxonomy
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
-    from uplam.distributed.build import build_map
+    from uplam.distributed.build import build_map, failed_part_way
     from uplam.distributed.drives import DriveSpec
     from uplam.io import atomic_write_text
     from uplam.perception.providers import resolve_perception
@@ -186,7 +186,7 @@ def fleet_map(
     except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
         raise _fail(_message(exc)) from None
 
-    store_path = store
+    store_path = None if store is None else Path(store).expanduser()
     final_path = None
     if store_path is not None:
         _refuse_existing_store(Path(store_path))
@@ -219,7 +219,8 @@ def fleet_map(
                 shutil.rmtree(store_path, ignore_errors=True)
             raise
     except (KeyError, ValueError, FileNotFoundError, FileExistsError, ImportError, OSError) as exc:
-        raise _fail(_message(exc)) from None
+        # refused before the work (2), or failed while the tasks ran (1)
+        raise _fail(_message(exc), code=1 if failed_part_way(exc) else 2) from None
     if final_path is not None and result.store is not None:
         from uplam.distributed.store import TileStore
 

@@ -99,14 +99,15 @@ class DriveSpec:
         drive once here, on the client); with ``taxonomy``, a drive that declares other
         classes is refused."""
         reg = registry if registry is not None else DataloaderRegistry.default()
+        path = Path(self.path).expanduser()
         if self.dataloader is not None and ":" in self.dataloader:
             reference = self.dataloader
             loader = import_loader(reference)
         else:
-            name = self.dataloader if self.dataloader is not None else reg.guess(self.path)
+            name = self.dataloader if self.dataloader is not None else reg.guess(path)
             loader = reg.get(name)
             reference = loader_reference(loader)
-        dataset = loader(Path(self.path), **dict(self.options))
+        dataset = loader(path, **dict(self.options))
         if taxonomy is not None:
             check_taxonomy(dataset, taxonomy, self.path)
         n = len(dataset)
@@ -119,7 +120,7 @@ class DriveSpec:
             )
         return ResolvedDrive(
             # absolute, so that workers started elsewhere (another folder) find it too
-            path=str(Path(self.path).expanduser().resolve()),
+            path=str(path.resolve()),
             loader=reference,
             options=json.loads(json.dumps(dict(self.options))),
             perception=self.perception,
