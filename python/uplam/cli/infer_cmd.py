@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import typer
 
-from uplam.cli.options import refused
+from uplam.cli.options import os_error_text, refused
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -93,8 +93,7 @@ def infer(
         raise typer.Exit(code=1) from None
     except OSError as exc:  # a full disk while writing a prediction
         discard_run_dir(run_dir)  # only if it is still empty
-        where = f"{exc.filename}: " if exc.filename else ""
-        typer.echo(f"error: {where}{exc.strerror or exc} after {len(index)} predictions", err=True)
+        typer.echo(f"error: {os_error_text(exc)} after {len(index)} predictions", err=True)
         raise typer.Exit(code=1) from None
     except KeyboardInterrupt as exc:
         # the predictions written so far stay, listed in index.json

@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 
 import typer
 
+from uplam.cli.options import os_error_text
 from uplam.io.results import RunFolder
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -72,6 +73,5 @@ def abandon_unfinished(folder: RunFolder) -> Iterator[None]:
         raise type(exc)(folder.abandon()) from None
     except OSError as exc:
         note = folder.abandon()
-        where = f"{exc.filename}: " if exc.filename else ""
-        typer.echo(f"error: {where}{exc.strerror or exc}; {note}", err=True)
+        typer.echo(f"error: {os_error_text(exc)}; {note}", err=True)
         raise typer.Exit(code=1) from None

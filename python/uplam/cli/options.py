@@ -42,6 +42,12 @@ def error_text(exc: BaseException) -> str:
     return str(exc)
 
 
+def os_error_text(exc: OSError) -> str:
+    """An OS error (a full disk, no permission) as ``PATH: reason``, or the reason alone."""
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{exc.strerror or exc}"
+
+
 def refused(exc: BaseException) -> typer.Exit:
     """Print ``exc`` as the ``error:`` line of input a command refuses before the work and
     return the exit (status 2) to raise; an unusable output folder is named as ``--out``."""

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from uplam.cli.options import ConfigFileOption, OverridesOption
+from uplam.cli.options import ConfigFileOption, OverridesOption, os_error_text
 from uplam.config import ConfigError, load_config
 
 LONG_DRIVE_M = 2000.0
@@ -126,9 +126,8 @@ def simulate(
         note = f"{out} is an unfinished drive (no meta.json); --overwrite replaces it"
         raise type(exc)(*([note] if unfinished else [])) from None
     except OSError as exc:  # a full disk
-        where = f"{exc.filename}: " if exc.filename else ""
         typer.echo(
-            f"error: {where}{exc.strerror or exc}; {out} is an unfinished drive (no "
+            f"error: {os_error_text(exc)}; {out} is an unfinished drive (no "
             "meta.json): --overwrite replaces it",
             err=True,
         )

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from uplam.cli.options import ConfigFileOption, OverridesOption, refused
+from uplam.cli.options import ConfigFileOption, OverridesOption, os_error_text, refused
 from uplam.config import ConfigError, load_config
 
 
@@ -97,8 +97,7 @@ def train(
         raise typer.Exit(code=1) from None
     except OSError as exc:  # a full disk while writing a checkpoint
         discard_run_dir(run_dir)  # only if it is still empty
-        where = f"{exc.filename}: " if exc.filename else ""
-        typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
+        typer.echo(f"error: {os_error_text(exc)}", err=True)
         raise typer.Exit(code=1) from None
     except KeyboardInterrupt as exc:
         # the run folder stays: its checkpoints resume the training
