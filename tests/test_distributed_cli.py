@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
@@ -438,3 +439,40 @@ def test_a_rerun_leaves_no_summary_of_another_map(drives, tmp_path):
     assert not (out / "metrics.json").exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["datasets"] == [str(a), str(b)]
+
+
+def test_a_rerun_removes_what_a_killed_build_left_on_this_machine(drives, tmp_path, monkeypatch):
+    """A build killed by SIGKILL (or the out-of-memory killer) cannot clean up its new store and
+    scratch; the next build into the folder removes them when their process is gone, and only
+    then (another machine's build, or one still running, keeps its folders)."""
+    pytest.importorskip("zarr")
+    import subprocess
+    import sys
+
+    from uplam.distributed import cli as fleet_cli
+
+    _in_process_scheduler(monkeypatch)
+    a, b = drives
+    out = tmp_path / "o"
+    opts = ["--out", str(out), "--scheduler", "local", "--no-progress"]
+    assert CliRunner().invoke(app, ["map", str(a), *opts]).exit_code == 0
+    done = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    dead = int(done.stdout)  # a process that has ended
+    tag = fleet_cli._host_tag()
+    killed = out / f".map.zarr.new-{tag}-{dead}-0123abcd"
+    scratch = out / f".map.zarr.new-{tag}-{dead}-0123abcd.partials-89abcdef"
+    running = out / f".map.zarr.new-{tag}-{os.getpid()}-0123abcd"
+    elsewhere = out / f".map.zarr.new-{'0' * 8 if tag != '0' * 8 else '1' * 8}-{dead}-0123abcd"
+    set_aside = out / f".map.zarr.old-{tag}-{dead}-0123abcd"
+    for folder in (killed, scratch, running, elsewhere, set_aside):
+        folder.mkdir()
+        (folder / "zarr.json").write_text("{}")
+    again = CliRunner().invoke(app, ["map", str(a), str(b), *opts])
+    assert again.exit_code == 0, again.output
+    assert not killed.exists() and not scratch.exists()
+    assert running.is_dir() and elsewhere.is_dir() and set_aside.is_dir()

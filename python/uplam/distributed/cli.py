@@ -9,16 +9,20 @@ per frame, with a ``drive`` column), ``config.yaml`` and ``summary.json``.
 
 A rerun into the same folder builds its ``map.zarr`` in a hidden folder beside the old one
 (``.map.zarr.new-*``) and puts it in place only once it is complete: a build that fails or is
-interrupted leaves the earlier store (and the files describing it) as they were. ``--store``
-names a new path; an existing one is refused, never replaced.
+interrupted leaves the earlier store (and the files describing it) as they were; what a build
+killed outright left there is removed by the next one (:func:`_remove_killed_builds`).
+``--store`` names a new path; an existing one is refused, never replaced.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
+import re
 import shutil
+import socket
 import uuid
 from pathlib import Path
 from typing import Any
@@ -88,10 +92,42 @@ def _replaceable(path: Path) -> bool:
     return not path.is_symlink() and _store_header(path) is not None
 
 
+def _host_tag() -> str:
+    """8 hex digits naming this machine in the names of a build's temporary folders."""
+    return hashlib.sha256(socket.gethostname().encode("utf-8")).hexdigest()[:8]
+
+
 def _new_store_path(final: Path) -> Path:
     """A hidden folder beside ``final``, unique to this build, for the new store until it is
-    complete (``final``, an earlier run's store, stays as it is until then)."""
-    return final.with_name(f".{final.name}.new-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    complete (``final``, an earlier run's store, stays as it is until then). Its name holds
+    this machine's tag and this process's id, for :func:`_remove_killed_builds`."""
+    tag = f"{_host_tag()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    return final.with_name(f".{final.name}.new-{tag}")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # someone else's process, or no such pid on this system: keep its files
+    return True
+
+
+def _remove_killed_builds(final: Path) -> list[Path]:
+    """Remove the new stores (and their scratch folders) of earlier builds into this run
+    folder whose process was killed before it could clean up (SIGKILL, out of memory): those
+    named for this machine whose process is gone. A build on another machine, or one still
+    running here, keeps its folders; a store set aside (``.old-``) is never touched."""
+    pattern = re.compile(rf"^\.{re.escape(final.name)}\.new-([0-9a-f]{{8}})-(\d+)-[0-9a-f]{{8}}")
+    removed = []
+    for entry in sorted(final.parent.iterdir()) if final.parent.is_dir() else []:
+        m = pattern.match(entry.name)
+        if m and m.group(1) == _host_tag() and not _process_alive(int(m.group(2))):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+    return removed
 
 
 def _put_in_place(new: Path, final: Path) -> None:
@@ -196,6 +232,7 @@ def fleet_map(
         final_path = run_dir / "map.zarr"
         if not _replaceable(final_path):
             raise _fail(f"{final_path}: not a uplam tile store; remove it or choose another --out")
+        _remove_killed_builds(final_path)
         store_path = _new_store_path(final_path)
     try:
         try:
