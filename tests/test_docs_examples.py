@@ -169,6 +169,24 @@ def _mapping_doc(ns: Namespace, cwd: Path) -> None:
     ns["other"] = _built_map(_drive(frames=2))
 
 
+def _online_stream(ns: Namespace, cwd: Path) -> None:
+    from uplam.localization import planar_increments
+
+    drive = _drive(frames=6)
+    _built_map(drive).save(cwd / "map.npz")
+    deltas = [None, *planar_increments(drive.gt_poses)]
+    ns["stream"] = [(drive[i], deltas[i]) for i in range(len(drive))]
+    pose = drive.gt_poses[0]
+    ns["first_guess"] = (pose[0, 3], pose[1, 3], float(np.arctan2(pose[1, 0], pose[0, 0])))
+    ns["truth"] = drive.gt_poses
+
+
+def _check_online(ns: Namespace) -> None:
+    # six frames of the map's own drive, exact odometry: the filter stays on the road
+    last = ns["truth"][-1]
+    assert np.hypot(ns["estimate"].x - last[0, 3], ns["estimate"].y - last[1, 3]) < 1.0
+
+
 def _trained_checkpoint(ns: Namespace, cwd: Path) -> None:
     _tiny_checkpoint(cwd / "results" / "latest" / "checkpoints" / "best.safetensors")
     ns["rgb0"] = np.zeros((32, 48, 3), np.uint8)
@@ -282,6 +300,7 @@ EXAMPLES = [
         prelude=_own_drive,
         check=_check_own_drive,
     ),
+    Example("docs/localization.md", "import uplam", prelude=_online_stream, check=_check_online),
     Example("docs/map-format.md", "import json, zipfile, numpy as np", prelude=_map_file),
     Example(
         "docs/mapping.md", "from uplam.mapping import MapBuilder, PanopticMap", prelude=_mapping_doc
