@@ -178,9 +178,9 @@ def follow_latest(path: str | Path) -> Path:
         name = p.read_text(encoding="utf-8").strip()
     except (OSError, UnicodeDecodeError):
         return p
+    # a run folder's own name (a timestamp, no path separator), beside the file
     target = p.parent / name
-    ok = name and "/" not in name and "\\" not in name and _run_key(name) is not None
-    return target if ok and target.is_dir() else p
+    return target if _run_key(name) is not None and target.is_dir() else p
 
 
 @dataclass(frozen=True)
@@ -218,15 +218,10 @@ class RunFolder:
         if self.new_run:
             update_latest_link(self.path.parent, self.path)
 
-    def discard(self) -> None:
-        """After a failure: remove what this run created if it is still empty."""
-        if self.created_from is not None:
-            discard_run_dir(self.path, up_to=self.created_from)
-
     def abandon(self) -> str:
-        """After an interrupt: remove the folders this run created, with what it wrote so far
-        (an unfinished run); a folder that existed before keeps its files. Returns what was
-        done, for the message."""
+        """After an interrupt or a failure: remove the folders this run created, with what it
+        wrote so far (an unfinished run); a folder that existed before keeps its files.
+        Returns what was done, for the message."""
         if self.created_from is None:
             return f"{self.path} keeps the files written so far (no summary of this run)"
         shutil.rmtree(self.created_from, ignore_errors=True)
