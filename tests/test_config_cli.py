@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+import typer.main
 import yaml
 from typer.testing import CliRunner
 
@@ -130,3 +131,15 @@ def test_config_that_is_a_folder_or_binary_is_a_clear_error(tmp_path):
         result = CliRunner().invoke(app, ["config", "dump", "--config", str(path)])
         assert result.exit_code == 2 and "error:" in result.output
         assert "Traceback" not in result.output
+
+
+def test_command_help_paragraphs_wrap_at_the_terminal_width():
+    # typer's rich help keeps a docstring's line breaks; each paragraph is one line so that
+    # a narrow terminal does not show the source's breaks between rich's own
+    root = typer.main.get_command(app)
+    for name in ("simulate", "localize", "map", "demo", "train", "infer"):
+        text = root.commands[name].help
+        assert text and "\n" not in text.replace("\n\n", ""), name
+    result = CliRunner().invoke(app, ["map", "--help"], env={"COLUMNS": "80"}, terminal_width=80)
+    assert result.exit_code == 0
+    assert "landmarks.csv, frames.csv" in " ".join(result.output.split())

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+import inspect
+from collections.abc import Callable
+from typing import Annotated, Any
 
 import typer
 
@@ -25,13 +27,28 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+
+def reflowed_help(docstring: str | None) -> str | None:
+    """A command's docstring with each paragraph on one line, so that ``--help`` wraps it
+    at the terminal's width (typer's rich help keeps the source's line breaks)."""
+    if docstring is None:
+        return None
+    paragraphs = inspect.cleandoc(docstring).split("\n\n")
+    return "\n\n".join(" ".join(p.split()) for p in paragraphs)
+
+
+def _add_command(name: str, command: Callable[..., Any]) -> None:
+    app.command(name, help=reflowed_help(command.__doc__))(interruptible(command))
+
+
 app.add_typer(config_cmd.app, name="config")
-app.command("simulate")(interruptible(simulate_cmd.simulate))
-app.command("localize")(interruptible(localize_cmd.localize))
-app.command("map")(interruptible(map_cmd.map_command))
-app.command("demo")(interruptible(demo_cmd.demo))
-app.command("train")(interruptible(train_cmd.train))
-app.command("infer")(interruptible(infer_cmd.infer))
+_add_command("simulate", simulate_cmd.simulate)
+_add_command("localize", localize_cmd.localize)
+_add_command("map", map_cmd.map_command)
+_add_command("demo", demo_cmd.demo)
+_add_command("train", train_cmd.train)
+_add_command("infer", infer_cmd.infer)
 
 
 def _version_callback(value: bool) -> None:
