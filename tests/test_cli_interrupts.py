@@ -119,7 +119,7 @@ def test_sigterm_cleans_up_like_ctrl_c(drive: Path, tmp_path: Path) -> None:
     script = f"""
 import os, signal, sys
 import uplam.io.atomic as atomic
-from uplam.cli import main
+from uplam._console import main
 
 replace = os.replace
 def replace_then_term(src, dst):
@@ -205,3 +205,36 @@ def test_localize_interrupted_while_writing(
     fresh = runner.invoke(app, args)
     assert fresh.exit_code == 130, fresh.output
     assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())
+
+
+_SLOW_COMMAND_IMPORT = """
+import sys, time
+
+class SlowCommands:
+    # stands in for the 0.2 s of imports behind the console script: the commands' module
+    def find_spec(self, name, path=None, target=None):
+        if name == "uplam.cli.app":
+            print("importing", flush=True)
+            time.sleep(60)
+        return None
+
+sys.meta_path.insert(0, SlowCommands())
+from uplam._console import main
+sys.argv = ["uplam", "--version"]
+main()
+"""
+
+
+def test_ctrl_c_while_the_commands_import_prints_one_line() -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_COMMAND_IMPORT],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    assert proc.stdout.readline() == "importing\n"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    assert err == "error: interrupted\n"

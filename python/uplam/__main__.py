@@ -1,5 +1,5 @@
 """``python -m uplam`` runs the CLI."""
 
-from uplam.cli import main
+from uplam._console import main
 
 main()

@@ -18,12 +18,12 @@ from typing import Any, TypeVar
 
 import typer
 
+from uplam._console import EXIT_INTERRUPTED
 from uplam.cli.options import os_error_text
 from uplam.io.results import RunFolder
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 
