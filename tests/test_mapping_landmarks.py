@@ -388,3 +388,58 @@ def test_landmark_arrays_handed_out_are_read_only_and_not_shared():
 def test_builder_refuses_a_config_section():
     with pytest.raises(ValueError, match=r"config: expected a uplam\.config\.UplamConfig"):
         MapBuilder(UplamConfig().mapping)  # type: ignore[arg-type]
+
+
+def _greedy_match_dense(ca, cla, cb, clb, radius_m):  # type: ignore[no-untyped-def]
+    """Plain NumPy reference: every pair's distance, then greedy by (distance, i, j)."""
+    ca, cb = np.asarray(ca, np.float64).reshape(-1, 3), np.asarray(cb, np.float64).reshape(-1, 3)
+    if not len(ca) or not len(cb):
+        return []
+    with np.errstate(invalid="ignore", over="ignore"):
+        d = np.sqrt(((ca[:, None, :] - cb[None, :, :]) ** 2).sum(axis=2))
+        ok = (np.asarray(cla)[:, None] == np.asarray(clb)[None, :]) & (d <= radius_m)
+    ii, jj = np.nonzero(ok)
+    pairs, used_a, used_b = [], set(), set()
+    for i, j in zip(*(a[np.lexsort((jj, ii, d[ii, jj]))] for a in (ii, jj)), strict=True):
+        if i not in used_a and j not in used_b:
+            used_a.add(int(i))
+            used_b.add(int(j))
+            pairs.append((int(i), int(j)))
+    return pairs
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_greedy_match_equals_the_all_pairs_reference(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    radius = float(rng.choice([0.05, 0.5, 1.0, 3.0]))
+    offset = rng.choice([0.0, -250.0, 5.4e6])  # UTM-sized world coordinates too
+    na, nb = (int(v) for v in rng.integers(0, 120, 2))
+    # clusters a few radii wide, so most tables have pairs, near misses and ties
+    hubs = rng.uniform(-20, 20, (6, 3))
+    ca = hubs[rng.integers(0, 6, na)] + rng.normal(0, radius, (na, 3)) + offset
+    cb = hubs[rng.integers(0, 6, nb)] + rng.normal(0, radius, (nb, 3)) + offset
+    if nb and na:
+        cb[: nb // 4] = ca[rng.integers(0, na, nb // 4)]  # exact duplicates: distance ties
+        cb[nb // 4 : nb // 2, :2] = ca[rng.integers(0, na, nb // 2 - nb // 4), :2] + radius
+    if seed % 5 == 0 and na > 3 and nb > 3:
+        ca[0] = np.nan
+        cb[1] = np.inf
+        ca[2] = cb[2] = 1e300  # beyond the hash's cells: paired with everything
+        ca[3] = [1e300, 1e300 + 1e284, 0.0]
+    cla = rng.integers(0, 3, na)
+    clb = rng.integers(0, 3, nb)
+    got = greedy_match(ca, cla, cb, clb, radius)
+    assert got == _greedy_match_dense(ca, cla, cb, clb, radius)
+    assert len({i for i, _ in got}) == len(got) == len({j for _, j in got})
+
+
+def test_greedy_match_of_large_tables_needs_no_all_pairs_array() -> None:
+    # 60,000 x 60,000 float64 distances would be 28.8 GB; the hash needs the pairs only
+    rng = np.random.default_rng(7)
+    n = 60_000
+    ca = np.c_[rng.uniform(0, 20_000, (n, 2)), np.full(n, 2.0)]
+    cb = ca + rng.normal(0, 0.05, ca.shape)
+    classes = rng.integers(2, 4, n)
+    pairs = greedy_match(ca, classes, cb, classes, 0.5)
+    assert len(pairs) >= 0.99 * n
+    assert all(i == j for i, j in pairs[:1000])

@@ -141,7 +141,7 @@ class _Accumulator:
         centers = self.sums / self.points[:, None]
         lo = table.centers.min(axis=0) - radius_m
         hi = table.centers.max(axis=0) + radius_m
-        # only accumulated landmarks near the table can match: keeps the fold linear
+        # only accumulated landmarks within the table's box can match (fewer rows to hash)
         near = np.flatnonzero(np.all((centers >= lo) & (centers <= hi), axis=1))
         if near.size:
             pairs = greedy_match(

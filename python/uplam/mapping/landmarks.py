@@ -103,6 +103,72 @@ def extract_instances(
     return out
 
 
+# Coordinates / (2 r) beyond this are rounded by more than a quarter cell (float64 has 52
+# fraction bits), so such centers are paired with every center of the other table instead.
+_FAR_CELL = 2.0**50
+
+
+def _pairs_within(
+    ca: np.ndarray, classes_a: np.ndarray, cb: np.ndarray, classes_b: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair (i, j) of the same class whose x and y both differ by at most ``radius_m``
+    (a superset of the pairs within ``radius_m`` in 3D), through a hash of x, y cells of
+    2 * radius_m: a pair within the radius lies in the same or a neighbouring cell however
+    the division rounds. Linear in the tables' sizes plus the pairs found."""
+    # relative to a common origin, so cell coordinates stay small for UTM-sized centers
+    finite_a = np.flatnonzero(np.isfinite(ca).all(axis=1))
+    finite_b = np.flatnonzero(np.isfinite(cb).all(axis=1))
+    if finite_a.size == 0 or finite_b.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    origin = np.minimum(ca[finite_a, :2].min(axis=0), cb[finite_b, :2].min(axis=0))
+    scaled_a = (ca[finite_a, :2] - origin) / (2.0 * radius_m)
+    scaled_b = (cb[finite_b, :2] - origin) / (2.0 * radius_m)
+    near_a = np.all(np.abs(scaled_a) < _FAR_CELL, axis=1)
+    near_b = np.all(np.abs(scaled_b) < _FAR_CELL, axis=1)
+    cells_a = np.floor(scaled_a[near_a]).astype(np.int64)
+    cells_b = np.floor(scaled_b[near_b]).astype(np.int64)
+    rows_a, rows_b = finite_a[near_a], finite_b[near_b]
+
+    # b's occupied cells, keyed (class, cx, cy), and b's rows grouped by cell
+    keys_b = np.column_stack([np.asarray(classes_b, np.int64)[rows_b], cells_b])
+    cell_keys, cell_of_b = np.unique(keys_b, axis=0, return_inverse=True)
+    cell_of_b = cell_of_b.reshape(-1)
+    by_cell = rows_b[np.argsort(cell_of_b, kind="stable")]
+    counts = np.bincount(cell_of_b, minlength=len(cell_keys))
+    starts = np.cumsum(counts) - counts
+
+    # a's nine neighbouring cells, looked up among b's cells
+    offsets = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+    query_rows = np.repeat(rows_a, len(offsets))
+    query_keys = np.column_stack(
+        [
+            np.asarray(classes_a, np.int64)[query_rows],
+            (cells_a[:, None, :] + offsets[None, :, :]).reshape(-1, 2),
+        ]
+    )
+    both = np.concatenate([cell_keys, query_keys])
+    _, where = np.unique(both, axis=0, return_inverse=True)
+    where = where.reshape(-1)
+    cell_at = np.full(len(cell_keys) + len(query_keys), -1, np.int64)
+    cell_at[where[: len(cell_keys)]] = np.arange(len(cell_keys))
+    hit_cell = cell_at[where[len(cell_keys) :]]
+    hit = hit_cell >= 0
+    query_rows, hit_cell = query_rows[hit], hit_cell[hit]
+    n = counts[hit_cell]
+    ii = np.repeat(query_rows, n)
+    first = np.repeat(starts[hit_cell] - (np.cumsum(n) - n), n)
+    jj = by_cell[np.arange(int(n.sum())) + first]
+
+    # far-out centers (rare): against every finite center of the other table
+    far_a, far_b = finite_a[~near_a], finite_b[~near_b]
+    extra_i = [np.repeat(far_a, finite_b.size), np.repeat(rows_a, far_b.size)]
+    extra_j = [np.tile(finite_b, far_a.size), np.tile(far_b, rows_a.size)]
+    ii = np.concatenate([ii, *extra_i])
+    jj = np.concatenate([jj, *extra_j])
+    same = np.asarray(classes_a, np.int64)[ii] == np.asarray(classes_b, np.int64)[jj]
+    return ii[same], jj[same]
+
+
 def greedy_match(
     centers_a: np.ndarray,
     classes_a: np.ndarray,
@@ -110,25 +176,31 @@ def greedy_match(
     classes_b: np.ndarray,
     radius_m: float,
 ) -> list[tuple[int, int]]:
-    """One-to-one pairs (i in a, j in b) of the same class within ``radius_m``, chosen greedily
-    by increasing distance (ties: lower i, then lower j)."""
+    """One-to-one pairs (i in a, j in b) of the same class within ``radius_m`` (3D), chosen
+    greedily by increasing distance (ties: lower i, then lower j).
+
+    Candidate pairs come from a spatial hash, so time and memory follow the tables' sizes
+    and the pairs near each other, not their product (a city's tables of 50,000 landmarks
+    each would need a 50,000 x 50,000 distance array)."""
     ca = np.asarray(centers_a, dtype=np.float64).reshape(-1, 3)
     cb = np.asarray(centers_b, dtype=np.float64).reshape(-1, 3)
     if ca.shape[0] == 0 or cb.shape[0] == 0:
         return []
-    d = np.sqrt(((ca[:, None, :] - cb[None, :, :]) ** 2).sum(axis=2))
-    ok = (np.asarray(classes_a)[:, None] == np.asarray(classes_b)[None, :]) & (d <= radius_m)
-    ii, jj = np.nonzero(ok)
-    order = np.lexsort((jj, ii, d[ii, jj]))
+    ii, jj = _pairs_within(ca, np.asarray(classes_a), cb, np.asarray(classes_b), radius_m)
+    with np.errstate(over="ignore"):  # centers near float64's limit: inf, no match
+        d = np.sqrt(((ca[ii] - cb[jj]) ** 2).sum(axis=1))
+    close = d <= radius_m
+    ii, jj, d = ii[close], jj[close], d[close]
+    order = np.lexsort((jj, ii, d))
     used_a: set[int] = set()
     used_b: set[int] = set()
     pairs = []
-    for i, j in zip(ii[order], jj[order], strict=True):
+    for i, j in zip(ii[order].tolist(), jj[order].tolist(), strict=True):
         if i in used_a or j in used_b:
             continue
-        used_a.add(int(i))
-        used_b.add(int(j))
-        pairs.append((int(i), int(j)))
+        used_a.add(i)
+        used_b.add(j)
+        pairs.append((i, j))
     return pairs
 
 
