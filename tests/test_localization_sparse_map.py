@@ -121,6 +121,13 @@ def test_uniform_initialization_draws_the_same_cells():
     a.initialize_uniform()
     b.initialize_uniform()
     np.testing.assert_array_equal(a.particles, b.particles)
+    # drawn by rank: the filter keeps no list of the map's cells (16 bytes per cell each)
+    listed = []
+    sparse.informative_cells = lambda: listed.append(1)  # type: ignore[method-assign]
+    c = ParticleFilter(sparse, rng=3)
+    c.initialize_uniform()
+    np.testing.assert_array_equal(c.particles, b.particles)
+    assert not listed
 
 
 def test_windows_are_cached_grown_and_clipped():

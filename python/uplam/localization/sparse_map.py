@@ -18,7 +18,7 @@ from uplam._validation import as_array
 from uplam.classes import VOID_ID
 from uplam.geometry.grid import GridWindow
 from uplam.localization.maps import GlobalMap, _check_labels, _present_classes
-from uplam.localization.windowed_map import WindowedGlobalMap
+from uplam.localization.windowed_map import WindowedGlobalMap, checked_ranks
 
 if TYPE_CHECKING:
     from uplam.mapping import PanopticMap
@@ -36,6 +36,9 @@ class SparseGlobalMap(WindowedGlobalMap):
     landmark ids (0 = none); margin_m: meters added on each side of a requested window, so
     that the following frames fall inside it; cached_windows: how many windows are kept.
     """
+
+    # random poses are drawn by rank from the cells' keys: no filter keeps its own list
+    centers_by_rank = True
 
     def __init__(
         self,
@@ -155,10 +158,23 @@ class SparseGlobalMap(WindowedGlobalMap):
 
     def informative_cells(self) -> np.ndarray:
         """(N, 2) float64 world centers of the cells with a class (meters), sorted by (iy, ix)
-        as :meth:`GlobalMap.informative_cells`."""
+        as :meth:`GlobalMap.informative_cells`: 16 bytes per cell. The particle filter does
+        not call it (it draws by rank: :meth:`informative_centers`)."""
+        return self._centers(self._keys)
+
+    def num_informative_cells(self) -> int:
+        """N, the cells with a class."""
+        return int(self._keys.shape[0])
+
+    def informative_centers(self, ranks: np.ndarray) -> np.ndarray:
+        """(n, 2) float64 world centers of the cells of ranks ``ranks`` (``0 <= rank < N``,
+        in the (iy, ix) order of :meth:`informative_cells`), without listing them all."""
+        return self._centers(self._keys[checked_ranks(ranks, self._keys.shape[0])])
+
+    def _centers(self, keys: np.ndarray) -> np.ndarray:
         r = self.resolution
-        ix = (self._keys & ((1 << _COLUMN_BITS) - 1)) + self._ix_min
-        iy = self._rows[self._keys >> _COLUMN_BITS]
+        ix = (keys & ((1 << _COLUMN_BITS) - 1)) + self._ix_min
+        iy = self._rows[keys >> _COLUMN_BITS]
         return np.column_stack([(ix + 0.5) * r, (iy + 0.5) * r])
 
     def _crop(self, x0: int, y0: int, x1: int, y1: int) -> GlobalMap:
