@@ -383,3 +383,113 @@ def test_class_layers_refuse_values_a_map_refuses(tmp_path):
     store = _write_raw(ids, tmp_path / "ids.zarr")
     with pytest.raises(TileStoreError, match="negative landmark id"):
         store.class_layers("evidential", store.window())
+
+
+def test_passes_bound_the_dense_buffers_by_cells_not_tiles():
+    """A block task writes (and a read decodes) at most PASS_EDGE_CELLS cells a side at a
+    time, one tile where tiles are larger: for every tile size the configuration allows."""
+    from uplam.distributed.store import PASS_EDGE_CELLS, tiles_per_pass
+
+    assert tiles_per_pass(64) == 8  # a whole default block (8 x 8 tiles), as before
+    assert tiles_per_pass(1024) == 1 and tiles_per_pass(512) == 1
+    for t in range(8, 1025):  # mapping.tile_size_cells allows 8..1024
+        n = tiles_per_pass(t)
+        assert n >= 1 and n * t <= max(t, PASS_EDGE_CELLS)
+
+
+def _spy_writes(monkeypatch):
+    """Record the (rows, columns) extent of every write into a cell array of a store."""
+    extents: list[tuple[int, int]] = []
+    original = zarr.Array.__setitem__
+
+    def spy(self, selection, value):
+        if isinstance(selection, tuple):  # the index tables are written as arr[...]
+            rows, cols = selection[0], selection[1]
+            extents.append((rows.stop - rows.start, cols.stop - cols.start))
+        return original(self, selection, value)
+
+    monkeypatch.setattr(zarr.Array, "__setitem__", spy)
+    return extents
+
+
+def _store_files(path):
+    return {p.relative_to(path).as_posix(): p.read_bytes() for p in path.rglob("*") if p.is_file()}
+
+
+def test_a_block_written_in_passes_is_the_store_written_at_once(tmp_path, monkeypatch):
+    """Passes of one tile give the same store, file for file and byte for byte, as one pass
+    per block; each write covers at most one pass."""
+    import uplam.distributed.store as store_mod
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+
+    rng = np.random.default_rng(11)
+    pm = PanopticMap.from_raw_cells(
+        _random_raw(rng), PAPER_TAXONOMY, 0.1, 8, sign_landmarks([1, 2, 3])
+    )
+    monkeypatch.setattr(store_mod, "PASS_EDGE_CELLS", 1 << 20)
+    whole = write_map(pm, tmp_path / "whole.zarr", block_tiles=4).path
+    monkeypatch.setattr(store_mod, "PASS_EDGE_CELLS", 8)  # one tile of 8 x 8 cells
+    extents = _spy_writes(monkeypatch)
+    passes = write_map(pm, tmp_path / "passes.zarr", block_tiles=4).path
+    cell_writes = [e for e in extents if 0 not in e]
+    assert cell_writes and max(max(e) for e in cell_writes) == 8
+    assert _store_files(whole) == _store_files(passes)
+    # reads decode one tile (and one array) at a time too, and give the map's cells
+    groups: list[int] = []
+    original = TileStore._read_group
+
+    def spy_group(self, picked, rel, arrays):
+        groups.append(len(picked))
+        return original(self, picked, rel, arrays)
+
+    monkeypatch.setattr(TileStore, "_read_group", spy_group)
+    reopened = TileStore(passes)
+    assert reopened.raw_cells().equals(pm.raw_cells())
+    # one tile, one array at a time
+    assert set(groups) == {1} and len(groups) == reopened.num_tiles * len(CELL_ARRAYS)
+
+
+def test_a_store_of_large_tiles_is_written_one_tile_at_a_time(tmp_path, monkeypatch):
+    """T = 512 (the largest tiles take 8 x 8 of them per default block, 4096 cells a side):
+    every write and every decoded group is one tile, and the store reads back exactly."""
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+
+    raw = _random_raw(np.random.default_rng(12))
+    # spread the cells over 3 x 2 tiles of 512 cells
+    spread = type(raw)(**{**raw.__dict__, "ix": raw.ix * 15, "iy": raw.iy * 15})
+    pm = PanopticMap.from_raw_cells(spread, PAPER_TAXONOMY, 0.1, 512, sign_landmarks([1, 2, 3]))
+    assert pm.num_tiles >= 4
+    extents = _spy_writes(monkeypatch)
+    st = write_map(pm, tmp_path / "large.zarr")  # block_tiles = 8
+    cell_writes = [e for e in extents if 0 not in e]
+    assert cell_writes and max(max(e) for e in cell_writes) <= 512
+    assert st.raw_cells().equals(pm.raw_cells())
+
+
+def test_the_tile_cache_is_bounded_by_bytes(tmp_path):
+    """The class-layer cache keeps tiles within cache_mib (5 bytes per cell of a tile), the
+    least recently used dropped first; cached_tiles caps the count on top."""
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+
+    pm = PanopticMap.from_raw_cells(
+        _random_raw(np.random.default_rng(13)), PAPER_TAXONOMY, 0.1, 8, sign_landmarks([1, 2, 3])
+    )
+    path = write_map(pm, tmp_path / "cache.zarr", block_tiles=2).path
+    per_tile = 8 * 8 * 5
+    full = pm.window()
+    for mib, count, want in ((3.5 * per_tile / 2**20, None, 3), (1.0, 5, 5), (0, None, 0)):
+        st = TileStore(path, cache_mib=mib, cached_tiles=count)
+        classes, _ = st.class_layers("evidential", full)
+        np.testing.assert_array_equal(classes, pm.layers("evidential", full).classes)
+        assert len(st._class_cache) == want and st.cache_bytes == want * per_tile
+    # the default: 20 MiB, 1024 tiles of 64 x 64 cells
+    st = TileStore(path)
+    st.class_layers("evidential", full)
+    assert st._cache_budget == 1024 * 64 * 64 * 5
+    assert len(st._class_cache) == st.num_tiles
+    for bad in (-1, float("nan"), float("inf"), "20", True):
+        with pytest.raises(ValueError, match="cache_mib"):
+            TileStore(path, cache_mib=bad)

@@ -20,6 +20,11 @@ and read window by window; a window reads only the chunks of the tiles it touche
 Writes: every chunk is written atomically (Zarr's local store writes a temporary file and
 renames it); the index, the landmarks and finally ``complete: true`` are written after every
 block, so a store whose build did not finish is refused on open rather than read half-empty.
+
+Memory: a block task writes, and a read decodes, at most ``PASS_EDGE_CELLS`` (512) cells a
+side (one tile where tiles are larger) of one cell array at a time, so the dense buffers
+follow that bound and the observed cells, not ``block_tiles`` x the tile size; the
+:class:`TileStore` cache of class layers is bounded in bytes (``cache_mib``).
 """
 
 from __future__ import annotations
@@ -68,6 +73,12 @@ STORE_FORMAT = "uplam-tile-store"
 STORE_FORMAT_VERSION = 2
 ATTRIBUTE = "uplam"
 INDEX_CHUNK_ROWS = 1 << 16
+# Cells a side of the dense rectangle that a block task writes, or a read decodes, at a time
+# (one tile where tiles are larger; see tiles_per_pass): bounds the dense working memory by
+# cells, not by tiles (at most 512^2 cells, 8 MiB for the evidence array with K = 4).
+PASS_EDGE_CELLS = 512
+# TileStore's tile cache of class layers: 1024 tiles of 64 x 64 cells at 5 bytes per cell
+DEFAULT_CACHE_MIB = 20.0
 
 # cell array -> (dtype, has a class axis); order = the columns of tiles/checksums
 CELL_ARRAYS: dict[str, tuple[str, bool]] = {
@@ -239,9 +250,24 @@ def _block_region(target: StoreTarget, block: tuple[int, int]) -> tuple[int, int
     return r0 * t, r1 * t, c0 * t, c1 * t
 
 
+def tiles_per_pass(tile_size: int, edge_cells: int | None = None) -> int:
+    """Tiles per edge of the dense rectangle that a block task writes, or a read decodes, at a
+    time: as many as fit in ``edge_cells`` (default :data:`PASS_EDGE_CELLS`) cells, at least
+    one. 8 for the default tiles of 64 x 64 cells (a whole default block), 1 from 512 cells up.
+    """
+    edge = PASS_EDGE_CELLS if edge_cells is None else int(edge_cells)
+    return max(1, edge // int(tile_size))
+
+
 def write_block(target: StoreTarget, block: CellBlock) -> BlockStats:
     """Write the tiles of one merged block (whole chunks; chunks of tiles without cells are
-    not written) and return their index entries and checksums."""
+    not written) and return their index entries and checksums.
+
+    The block is written in passes of at most :func:`tiles_per_pass` x ``tiles_per_pass``
+    tiles (one rectangle of at most ``PASS_EDGE_CELLS`` cells a side, or one tile where tiles
+    are larger), one cell array at a time, and only passes that hold cells are written: the
+    dense buffer is at most one array over one pass, whatever ``block_tiles`` and the tile
+    size (a whole default block of 8 x 8 tiles of 64 cells is one pass, as before)."""
     zarr = _zarr()
     grid = target.grid
     t, k = grid.tile_size, grid.num_classes
@@ -251,32 +277,50 @@ def write_block(target: StoreTarget, block: CellBlock) -> BlockStats:
     rows, cols = raw.iy - oy, raw.ix - ox
     if len(raw) and (rows.min() < r0 or rows.max() >= r1 or cols.min() < c0 or cols.max() >= c1):
         raise ValueError(f"block {block.block}: cells outside the block or the store's arrays")
-    group = zarr.open_group(target.path, mode="r+")
-    dense: dict[str, np.ndarray] = {}
-    for name, (dtype, per_class) in CELL_ARRAYS.items():
-        shape = (r1 - r0, c1 - c0) + ((k,) if per_class else ())
-        arr = np.zeros(shape, dtype=np.dtype(dtype))
-        arr[rows - r0, cols - c0] = getattr(raw, name)
-        group[name][r0:r1, c0:c1] = arr
-        dense[name] = arr
     if len(raw) == 0:
         empty = np.zeros((0, 2), np.int64)
         return BlockStats(
             block.block, empty, np.zeros(0, np.int64), np.zeros((0, 6), np.uint32), None
         )
-    lt_x = (cols - c0) // t
-    lt_y = (rows - r0) // t
-    keys = np.unique(lt_y * ((c1 - c0) // t) + lt_x)
-    per_row = (c1 - c0) // t
-    local = np.stack([keys % per_row, keys // per_row], axis=1)
-    counts = np.bincount(lt_y * per_row + lt_x, minlength=int(keys.max()) + 1)[keys]
-    sums = np.zeros((keys.size, len(CELL_ARRAYS)), np.uint32)
-    for i, (lx, ly) in enumerate(local):
-        for j, name in enumerate(CELL_ARRAYS):
-            sums[i, j] = tile_checksum(dense[name][ly * t : (ly + 1) * t, lx * t : (lx + 1) * t])
-    tiles = local + np.array([c0 // t + target.origin_tile[0], r0 // t + target.origin_tile[1]])
+    group = zarr.open_group(target.path, mode="r+")
+    arrays = {name: group[name] for name in CELL_ARRAYS}
+    span = tiles_per_pass(t) * t  # cells per pass edge
+    pass_x, pass_y = (cols - c0) // span, (rows - r0) // span
+    key = pass_y * (-(-(c1 - c0) // span)) + pass_x
+    order = np.argsort(key, kind="stable")  # (iy, ix) order within a pass is kept
+    key = key[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], key.size]
+    found_tiles, found_counts, found_sums = [], [], []
+    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+        picked = order[s:e]
+        py0 = r0 + int(pass_y[picked[0]]) * span
+        px0 = c0 + int(pass_x[picked[0]]) * span
+        py1, px1 = min(py0 + span, r1), min(px0 + span, c1)
+        rr, cc = rows[picked] - py0, cols[picked] - px0
+        per_row = (px1 - px0) // t
+        lt = (rr // t) * per_row + cc // t
+        keys = np.unique(lt)
+        local = np.stack([keys % per_row, keys // per_row], axis=1)
+        found_counts.append(np.bincount(lt, minlength=int(keys.max()) + 1)[keys])
+        sums = np.zeros((keys.size, len(CELL_ARRAYS)), np.uint32)
+        for j, (name, (dtype, per_class)) in enumerate(CELL_ARRAYS.items()):
+            shape = (py1 - py0, px1 - px0) + ((k,) if per_class else ())
+            dense = np.zeros(shape, dtype=np.dtype(dtype))
+            dense[rr, cc] = getattr(raw, name)[picked]
+            arrays[name][py0:py1, px0:px1] = dense
+            for i, (lx, ly) in enumerate(local):
+                sums[i, j] = tile_checksum(dense[ly * t : (ly + 1) * t, lx * t : (lx + 1) * t])
+            del dense
+        found_sums.append(sums)
+        found_tiles.append(local + np.array([px0 // t, py0 // t]) + np.asarray(target.origin_tile))
+    tiles = np.concatenate(found_tiles).astype(np.int64)
+    by_tile = np.lexsort((tiles[:, 0], tiles[:, 1]))  # sorted by (ty, tx), as the index
+    counts = np.concatenate(found_counts).astype(np.int64)[by_tile]
     bounds = (int(raw.ix.min()), int(raw.iy.min()), int(raw.ix.max()), int(raw.iy.max()))
-    return BlockStats(block.block, tiles.astype(np.int64), counts.astype(np.int64), sums, bounds)
+    return BlockStats(
+        block.block, tiles[by_tile], counts, np.concatenate(found_sums)[by_tile], bounds
+    )
 
 
 def _write_table(group: Any, name: str, values: np.ndarray) -> None:
@@ -390,6 +434,10 @@ _CLASS_ARRAYS: dict[str, tuple[str, ...]] = {
 }
 
 
+def _layer_bytes(layers: tuple[np.ndarray, np.ndarray]) -> int:
+    return int(layers[0].nbytes + layers[1].nbytes)
+
+
 def _invalid_values(cells: dict[str, np.ndarray]) -> str | None:
     """Why ``PanopticGrid.from_raw`` would refuse these observed cells (only the arrays
     ``cells`` holds are checked), or None: counts above ``MAX_CELL_COUNT``; evidence sums out
@@ -454,17 +502,32 @@ class TileStore:
     :meth:`raw_cells`, :meth:`load` and :meth:`layers` read the tiles a window touches.
     Anything wrong raises :class:`TileStoreError` naming the path and the reason.
 
-    :meth:`class_layers` keeps the class and instance layers of the last ``cached_tiles``
-    tiles it read (5 bytes per cell: 20 KiB per tile of 64 x 64 cells), so that overlapping
-    windows read and check each tile once; 0 keeps none.
+    :meth:`class_layers` keeps the class and instance layers of the tiles it read, the least
+    recently used dropped first, within ``cache_mib`` MiB (5 bytes per cell of a tile: 20 KiB
+    per tile of 64 x 64 cells, so the default 20 MiB holds 1024 such tiles, 4 of 1024 x 1024
+    cells), and at most ``cached_tiles`` tiles where that is given (None: the budget alone);
+    overlapping windows then read and check each tile once. 0 (either) keeps none.
     """
 
-    def __init__(self, path: str | Path, *, cached_tiles: int = 1024) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        cache_mib: float = DEFAULT_CACHE_MIB,
+        cached_tiles: int | None = None,
+    ) -> None:
         zarr = _zarr()
         # absolute: the store stays the one opened if the working directory changes (a
         # relative root read another folder's chunks, reported as corrupt)
         self.path = Path(path).absolute()
-        self._cached_tiles = as_integer(cached_tiles, "cached_tiles", minimum=0)
+        self._cached_tiles = (
+            None if cached_tiles is None else as_integer(cached_tiles, "cached_tiles", minimum=0)
+        )
+        budget = float(cache_mib) if isinstance(cache_mib, (int, float)) else float("nan")
+        if isinstance(cache_mib, bool) or not (np.isfinite(budget) and budget >= 0):
+            raise ValueError(f"cache_mib: expected a finite number >= 0, got {cache_mib!r}")
+        self._cache_budget = int(budget * (1 << 20))
+        self._cache_bytes = 0
         # (method, tile index) -> (T, T) classes and instances, least recently used first
         self._class_cache: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = (
             OrderedDict()
@@ -681,19 +744,22 @@ class TileStore:
         inside = (c[:, 0] >= lo[0]) & (c[:, 0] <= hi[0]) & (c[:, 1] >= lo[1]) & (c[:, 1] <= hi[1])
         return np.flatnonzero(inside)
 
-    def raw_cells(self, window: GridWindow | None = None, *, group_tiles: int = 8) -> RawCells:
+    def raw_cells(
+        self, window: GridWindow | None = None, *, group_tiles: int | None = None
+    ) -> RawCells:
         """The raw cells of every stored tile that ``window`` touches (whole tiles; default:
-        all), sorted by (iy, ix). Every tile is checked against its checksum. Chunks are
-        decoded here, one file per tile and array, or where this module cannot decode them
-        (see :func:`_chunk_dir`) read by zarr ``group_tiles`` x ``group_tiles`` tiles per
-        call."""
+        all), sorted by (iy, ix). Every tile is checked against its checksum. Tiles are
+        decoded ``group_tiles`` x ``group_tiles`` at a time (default :func:`tiles_per_pass`:
+        at most 512 x 512 cells, one tile where tiles are larger), so the dense buffers follow
+        that group, not the window; chunks are decoded here, one file per tile and array, or
+        where this module cannot decode them (see :func:`_chunk_dir`) read by zarr one group
+        per call. Memory otherwise follows the observed cells (about 3 x 112 bytes each for
+        K = 4 while they are gathered and sorted)."""
         t = self.tile_size
         pieces: list[dict[str, np.ndarray]] = []
         for group, rel in self._groups(self.tiles_in(window), group_tiles):
-            blocks = self._read_group(group, rel, tuple(CELL_ARRAYS))
-            observed = blocks["counts"] > 0
+            observed, cells = self._observed_cells(group, rel, tuple(CELL_ARRAYS))
             tile, rr, cc = np.nonzero(observed)
-            cells = {name: block[observed] for name, block in blocks.items()}
             cells["ix"] = (rel[tile, 0] + self._origin[0]) * t + cc
             cells["iy"] = (rel[tile, 1] + self._origin[1]) * t + rr
             pieces.append(cells)
@@ -704,11 +770,12 @@ class TileStore:
         order = np.lexsort((out["ix"], out["iy"]))
         return RawCells(**{n: np.ascontiguousarray(out[n][order]) for n in RAW_FIELDS})
 
-    def observed_per_row(self, *, group_tiles: int = 8) -> np.ndarray:
+    def observed_per_row(self, *, group_tiles: int | None = None) -> np.ndarray:
         """``(num_tiles, T)`` int32: the observed cells (count > 0) of each row of each stored
         tile, tiles in the order of :attr:`tiles` and rows by increasing ``iy``. Reads only
         the ``counts`` array, every chunk once (``group_tiles`` x ``group_tiles`` tiles at a
-        time), each checked against its checksum and the tile's cell count."""
+        time; default :func:`tiles_per_pass`), each checked against its checksum and the
+        tile's cell count."""
         out = np.zeros((self._num_tiles, self.tile_size), np.int32)
         for group, rel in self._groups(np.arange(self._num_tiles), group_tiles):
             counts = self._read_group(group, rel, ("counts",))["counts"]
@@ -716,13 +783,14 @@ class TileStore:
         return out
 
     def class_layers(
-        self, method: str, window: GridWindow, *, group_tiles: int = 8
+        self, method: str, window: GridWindow, *, group_tiles: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(classes, instances)`` of ``method`` over ``window``, ``(ny, nx)`` uint8 (``VOID_ID``
         unobserved) and int32: what :meth:`layers` gives, reading only the arrays that the
         aggregator's class needs (e.g. 40 of the 96 bytes per cell of the evidential map);
         those arrays' chunks are checked against their checksums, their values as a map
-        checks them."""
+        checks them. Tiles are read ``group_tiles`` x ``group_tiles`` at a time (default
+        :func:`tiles_per_pass`); the layers read go through the tile cache (see the class)."""
         check_method(method)
         w = self._check_window(window)
         picked = self.tiles_in(w)
@@ -742,9 +810,13 @@ class TileStore:
         layers.update(fresh)
         with self._cache_lock:
             for idx, tile_layers in fresh.items():
-                self._class_cache[(method, idx)] = tile_layers
-            while len(self._class_cache) > self._cached_tiles:
-                self._class_cache.popitem(last=False)
+                key = (method, idx)
+                old = self._class_cache.pop(key, None)  # another thread may have read it too
+                if old is not None:
+                    self._cache_bytes -= _layer_bytes(old)
+                self._class_cache[key] = tile_layers
+                self._cache_bytes += _layer_bytes(tile_layers)
+            self._evict()
         classes = np.full(w.shape, VOID_ID, np.uint8)
         instances = np.zeros(w.shape, np.int32)
         t = self.tile_size
@@ -760,15 +832,13 @@ class TileStore:
         return classes, instances
 
     def _class_tiles(
-        self, method: str, picked: np.ndarray, group_tiles: int
+        self, method: str, picked: np.ndarray, group_tiles: int | None
     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per group of the tiles ``picked``: their indices and ``(n, T, T)`` class (uint8,
         ``VOID_ID`` unobserved) and instance (int32) layers."""
         source = _CLASS_SOURCE[method]
         for group, rel in self._groups(picked, group_tiles):
-            blocks = self._read_group(group, rel, _CLASS_ARRAYS[method])
-            observed = blocks["counts"] > 0
-            cells = {name: block[observed] for name, block in blocks.items()}
+            observed, cells = self._observed_cells(group, rel, _CLASS_ARRAYS[method])
             reason = _invalid_values(cells)
             if reason is not None:
                 raise self._fail(f"invalid cell values ({reason})")
@@ -782,6 +852,23 @@ class TileStore:
             instances[observed] = cells["instances"]
             yield group, classes, instances
 
+    def _evict(self) -> None:
+        """Drop the least recently used tiles until the cache holds at most ``cache_mib`` MiB
+        (and ``cached_tiles`` tiles where that is set); the caller holds the lock."""
+        while self._class_cache and (
+            self._cache_bytes > self._cache_budget
+            or (self._cached_tiles is not None and len(self._class_cache) > self._cached_tiles)
+        ):
+            _, dropped = self._class_cache.popitem(last=False)
+            self._cache_bytes -= _layer_bytes(dropped)
+
+    @property
+    def cache_bytes(self) -> int:
+        """Bytes of the class and instance layers in the tile cache (at most ``cache_mib``
+        MiB)."""
+        with self._cache_lock:
+            return self._cache_bytes
+
     def _check_ids(self, instances: np.ndarray) -> None:
         """Refuse landmark ids that the landmark table lacks."""
         used = np.unique(instances[instances > 0])
@@ -789,10 +876,13 @@ class TileStore:
             raise self._fail("instances hold landmark ids missing from the landmark table")
 
     def _groups(
-        self, picked: np.ndarray, group_tiles: int
+        self, picked: np.ndarray, group_tiles: int | None
     ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """The tiles ``picked`` in groups of ``group_tiles`` x ``group_tiles`` tiles: their
-        indices and array-relative tile coords (n, 2) (tx, ty)."""
+        """The tiles ``picked`` in groups of ``group_tiles`` x ``group_tiles`` tiles (None:
+        :func:`tiles_per_pass`): their indices and array-relative tile coords (n, 2) (tx,
+        ty)."""
+        if group_tiles is None:
+            group_tiles = tiles_per_pass(self.tile_size)
         group_tiles = as_integer(group_tiles, "group_tiles", minimum=1)
         if picked.size == 0:
             return
@@ -805,24 +895,45 @@ class TileStore:
         for s, e in zip(starts, ends, strict=True):
             yield picked[s:e], rel[s:e]
 
+    def _observed_cells(
+        self, picked: np.ndarray, rel: np.ndarray, arrays: tuple[str, ...]
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The ``(n, T, T)`` mask of the observed cells of the tiles ``picked`` and the values
+        of ``arrays`` (``counts`` first) at those cells, each array's blocks read, checked and
+        dropped before the next: the dense buffers are one array of one group at a time."""
+        counts = self._read_group(picked, rel, ("counts",))["counts"]
+        observed = counts > 0
+        cells = {"counts": counts[observed]}
+        del counts
+        for name in arrays:
+            if name != "counts":
+                cells[name] = self._read_group(picked, rel, (name,))[name][observed]
+        return observed, cells
+
     def _read_group(
         self, picked: np.ndarray, rel: np.ndarray, arrays: tuple[str, ...]
     ) -> dict[str, np.ndarray]:
         """The blocks of ``arrays`` of the tiles ``picked`` (array-relative tile coords
         ``rel``), stacked: ``(n, T, T)`` or ``(n, T, T, K)``; every tile's blocks are checked
-        against their checksums and its cell count."""
-        blocks = {name: self._tile_blocks(name, picked, rel) for name in arrays}
-        for i, idx in enumerate(picked):
-            for j, name in enumerate(CELL_ARRAYS):
-                if name in blocks and tile_checksum(blocks[name][i]) != int(
-                    self._checksums[idx, j]
-                ):
+        against their checksums and (where ``arrays`` holds ``counts``) its cell count."""
+        columns = {name: j for j, name in enumerate(CELL_ARRAYS)}
+        stacked = {}
+        # one array at a time, stacked as soon as it is checked: the decoded blocks of one
+        # array and the stacked arrays, not every array twice
+        for name in sorted(arrays, key=columns.__getitem__):
+            blocks = self._tile_blocks(name, picked, rel)
+            for i, idx in enumerate(picked):
+                if tile_checksum(blocks[i]) != int(self._checksums[idx, columns[name]]):
                     tx, ty = (int(v) for v in self._tiles[idx])
                     raise self._fail(
                         f"tile ({tx}, {ty}), array {name}: chunk missing or corrupt "
                         "(checksum mismatch)"
                     )
-        stacked = {name: np.stack(b) for name, b in blocks.items()}
+            stacked[name] = np.stack(blocks)
+            del blocks
+        stacked = {name: stacked[name] for name in arrays}
+        if "counts" not in stacked:
+            return stacked
         found = np.count_nonzero(stacked["counts"], axis=(1, 2))
         wrong = np.flatnonzero(found != self._tile_cells[picked])
         if wrong.size:

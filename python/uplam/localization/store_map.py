@@ -3,8 +3,8 @@ machine holds in memory.
 
 :class:`TileStoreGlobalMap` reads only the stored tiles of each window the particle filter
 asks for (:class:`~uplam.localization.windowed_map.WindowedGlobalMap`), so memory stays at a
-few windows (and the store's cache of tile class layers, ``TileStore(cached_tiles=...)``)
-whatever the map's size; the scores equal those of the whole map. The store's
+few windows (and the store's cache of tile class layers, ``TileStore(cache_mib=20)``)
+whatever the map's size and tile size; the scores equal those of the whole map. The store's
 cells are checked as :class:`~uplam.distributed.TileStore` checks them (checksums, cell
 counts); a damaged tile raises :class:`~uplam.distributed.TileStoreError` when a window first
 touches it. Needs the ``dask`` extra (zarr).
