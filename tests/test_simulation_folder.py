@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from simulation_support import small_config
+from uplam.classes import PAPER_TAXONOMY
 from uplam.cli import app
 from uplam.data import gt_map, gt_poses
 from uplam.data.registry import DataloaderRegistry
@@ -365,3 +366,82 @@ def test_simulate_refuses_a_taxonomy_it_does_not_label(tmp_path):
     assert r.exit_code == 2, r.output
     assert "the simulator labels the paper's classes" in r.output
     assert not out.exists()
+
+
+class _MoreClasses:
+    """A drive of ``taxonomy`` (its ``taxonomy`` attribute): the frames of ``base`` with
+    perception logits padded to ``channels`` (default: one per class) by very unlikely
+    channels; frame ``odd`` (if any) keeps ``base``'s channel count."""
+
+    def __init__(self, base, taxonomy, channels=None, odd=None):
+        self.base, self.taxonomy, self.odd = base, taxonomy, odd
+        self.channels = taxonomy.num_classes if channels is None else channels
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        from dataclasses import replace
+
+        from uplam.data import PerceptionImage
+
+        frame = self.base[i]
+        if i == self.odd:
+            return frame
+        perception = {}
+        for cam, per in frame.perception.items():
+            h, w, k = per.logits.shape
+            pad = np.full((h, w, self.channels - k), -8.0, np.float32)
+            logits = np.concatenate([per.logits, pad], axis=-1)
+            perception[cam] = PerceptionImage.from_logits(logits, per.instance, valid=per.valid)
+        return replace(frame, perception=perception)
+
+
+def _taxonomy(k, things=(0,)):
+    from uplam.classes import ClassTaxonomy
+
+    return ClassTaxonomy.from_specs([(f"k{i}", (10 * i, 20, 30), i in things) for i in range(k)])
+
+
+def test_write_drive_keeps_the_datasets_own_taxonomy(written, tmp_path):
+    # a rewrite of a drive of other classes (K = 9, and K = 4 of other names and thing flags)
+    # declares the drive's classes, not the paper's
+    nine = write_drive(_MoreClasses(FolderDataset(written), _taxonomy(9)), tmp_path / "nine")
+    back = FolderDataset(nine)
+    assert back.taxonomy == _taxonomy(9)
+    assert back[0].perception["front"].alpha.shape[-1] == 9
+    again = write_drive(back, tmp_path / "again")
+    assert FolderDataset(again).taxonomy == _taxonomy(9)
+    assert FolderDataset(again)[2].perception["front"].alpha.shape[-1] == 9
+
+    four = fresh_copy(written, tmp_path)
+    meta = json.loads((four / "meta.json").read_text())
+    meta["taxonomy"] = _taxonomy(4, things=(1, 3)).to_records()
+    (four / "meta.json").write_text(json.dumps(meta))
+    out = write_drive(FolderDataset(four), tmp_path / "four")
+    assert FolderDataset(out).taxonomy == _taxonomy(4, things=(1, 3))
+    # an explicit taxonomy still wins; a dataset without one gets the paper's
+    named = write_drive(FolderDataset(four), tmp_path / "named", taxonomy=PAPER_TAXONOMY)
+    assert FolderDataset(named).taxonomy == PAPER_TAXONOMY
+    assert FolderDataset(written).taxonomy == PAPER_TAXONOMY
+
+
+def test_write_drive_refuses_perception_of_other_classes(written, tmp_path):
+    ds = FolderDataset(written)
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match=r"frame 0, camera 'front'.* 4 class channels.* 9 classes"):
+        write_drive(ds, out, taxonomy=_taxonomy(9))
+    assert not out.exists()  # refused before anything is written
+    # an existing drive is not replaced by a refused rewrite
+    copy = fresh_copy(written, tmp_path)
+    with pytest.raises(ValueError, match="frame 0"):
+        write_drive(_MoreClasses(ds, PAPER_TAXONOMY, channels=5), copy, overwrite=True)
+    assert FolderDataset(copy).taxonomy == PAPER_TAXONOMY and len(FolderDataset(copy)) == 3
+    # a later frame of other channels stops the write before meta.json: an unfinished drive
+    odd = tmp_path / "odd"
+    with pytest.raises(ValueError, match=r"frame 1, camera 'front'.* 4 class channels.* 9"):
+        write_drive(_MoreClasses(ds, _taxonomy(9), odd=1), odd)
+    assert not (odd / "meta.json").exists()
+    # without perception the channels are not checked (no perception file is written)
+    plain = write_drive(ds, tmp_path / "plain", perception=False, taxonomy=_taxonomy(9))
+    assert FolderDataset(plain).taxonomy == _taxonomy(9)

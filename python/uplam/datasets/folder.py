@@ -279,6 +279,30 @@ def prepare_drive_folder(out: str | Path, *, overwrite: bool = False) -> Path:
     return folder
 
 
+def drive_taxonomy(dataset: Dataset, taxonomy: ClassTaxonomy | None = None) -> ClassTaxonomy:
+    """The classes a drive of ``dataset`` is written with: ``taxonomy`` when given, else the
+    dataset's own ``taxonomy`` (a :class:`~uplam.classes.ClassTaxonomy`, e.g. a
+    :class:`FolderDataset`'s meta.json), else the paper's."""
+    if taxonomy is not None:
+        return taxonomy
+    own = getattr(dataset, "taxonomy", None)
+    return own if isinstance(own, ClassTaxonomy) else PAPER_TAXONOMY
+
+
+def check_frame_perception(frame: Frame, taxonomy: ClassTaxonomy) -> None:
+    """Raise ValueError naming the frame and camera when one of the frame's perception images
+    has another number of class channels than ``taxonomy`` has classes: meta.json would
+    declare classes the perception files do not hold (the drive could not be read back)."""
+    for cam, per in frame.perception.items():
+        k = per.alpha.shape[-1] if per.logits is None else per.logits.shape[-1]
+        if k != taxonomy.num_classes:
+            raise ValueError(
+                f"frame {frame.index}, camera {cam!r}: the perception has {k} class channels, "
+                f"the taxonomy written to meta.json has {taxonomy.num_classes} classes "
+                f"({', '.join(taxonomy.names)}); pass taxonomy= with the perception's classes"
+            )
+
+
 @dataclass
 class WrittenFrames:
     """What :func:`write_frames` wrote: timestamps per frame index, the calibration, and
@@ -301,24 +325,44 @@ def write_frames(
     logits_dtype: type = np.float16,
     compress_perception: bool = False,
     progress: Callable[[int], None] | None = None,
+    taxonomy: ClassTaxonomy | None = None,
+    prefetched: dict[int, Frame] | None = None,
 ) -> WrittenFrames:
     """Write the files of frames ``indices`` of ``dataset`` (label images when it has
-    ``labels(index, camera)`` and ``labels`` is true); ``progress(i)`` after each frame."""
+    ``labels(index, camera)`` and ``labels`` is true, for the cameras its
+    ``has_labels(camera)`` admits where it has that method); ``progress(i)`` after each frame.
+
+    With ``perception``, each frame's perception must have one channel per class of
+    ``taxonomy`` (default :func:`drive_taxonomy`: the dataset's own, else the paper's), the
+    classes :func:`finish_drive` writes to meta.json: ValueError (:func:`check_frame_perception`)
+    before the first file of a frame that does not. ``prefetched``: frames already read, by
+    index, used instead of reading them again (and taken out of the dict).
+    """
+    tax = drive_taxonomy(dataset, taxonomy)
     label_fn = getattr(dataset, "labels", None) if labels else None
-    out = WrittenFrames(labels=label_fn is not None)
+    # a drive folder has labels() but perhaps no label images (FolderDataset.has_labels)
+    has_labels = getattr(dataset, "has_labels", None)
+    out = WrittenFrames()
     # encoding and writing (zlib, PNG, fsync release the GIL) overlap with generating the
     # next frames; a short queue bounds the memory held by frames not yet written
     pending: deque[Future[None]] = deque()
     with ThreadPoolExecutor(max_workers=WRITER_THREADS) as pool:
         for i in indices:
-            frame = dataset[i]
+            frame = prefetched.pop(i) if prefetched and i in prefetched else dataset[i]
+            if perception:
+                check_frame_perception(frame, tax)
             out.calibration = out.calibration or frame.calibration
             out.timestamps[i] = frame.timestamp
             lab = (
-                {cam: label_fn(i, cam) for cam in frame.calibration.camera_names}
+                {
+                    cam: label_fn(i, cam)
+                    for cam in frame.calibration.camera_names
+                    if has_labels is None or has_labels(cam)
+                }
                 if label_fn is not None
                 else None
             )
+            out.labels |= bool(lab)
             out.images |= bool(frame.images)
             out.perception |= perception and bool(frame.perception)
             pending.append(
@@ -346,11 +390,13 @@ def finish_drive(
     dataset: Dataset,
     written: WrittenFrames,
     *,
-    taxonomy: ClassTaxonomy = PAPER_TAXONOMY,
+    taxonomy: ClassTaxonomy | None = None,
     source: Mapping[str, Any] | None = None,
 ) -> None:
     """Write timestamps, poses, ground truth and, last, meta.json for a drive whose frames
-    are all written."""
+    are all written. ``taxonomy``: the classes meta.json declares; None means the dataset's
+    own ``taxonomy`` when it has one, else the paper's (:func:`drive_taxonomy`), as for
+    :func:`write_frames`."""
     n = len(dataset)
     missing = [i for i in range(n) if i not in written.timestamps]
     if missing:
@@ -371,7 +417,7 @@ def finish_drive(
         folder,
         num_frames=n,
         calibration=written.calibration or Calibration(),
-        taxonomy=taxonomy,
+        taxonomy=drive_taxonomy(dataset, taxonomy),
         contents={
             "poses": poses is not None,
             "images": written.images,
@@ -389,7 +435,7 @@ def write_drive(
     *,
     perception: bool = True,
     labels: bool = True,
-    taxonomy: ClassTaxonomy = PAPER_TAXONOMY,
+    taxonomy: ClassTaxonomy | None = None,
     source: Mapping[str, Any] | None = None,
     progress: Callable[[int], None] | None = None,
     logits_dtype: type = np.float16,
@@ -402,7 +448,20 @@ def write_drive(
     camera the ground-truth label images when the dataset has ``labels(index, camera)`` and
     ``labels`` is true. ``progress(i)`` is called after each frame. ``out`` must be empty or
     absent; ``overwrite`` replaces an existing drive (:func:`prepare_drive_folder`).
+
+    ``taxonomy``: the classes meta.json declares (the ids of the perception channels, label
+    images and ground truth). None (the default) means the dataset's own ``taxonomy`` when it
+    has one (a :class:`FolderDataset` keeps its meta.json's classes), else the paper's four.
+    With ``perception``, a frame whose perception has another number of channels is refused
+    (ValueError naming the frame and camera): the first frame is checked before anything is
+    written or an existing drive is replaced.
     """
+    tax = drive_taxonomy(dataset, taxonomy)
+    first: dict[int, Frame] = {}
+    check_drive_folder(out, overwrite=overwrite)  # a refused folder before reading a frame
+    if perception and len(dataset) > 0:
+        first[0] = dataset[0]
+        check_frame_perception(first[0], tax)
     folder = prepare_drive_folder(out, overwrite=overwrite)
     written = write_frames(
         dataset,
@@ -413,8 +472,10 @@ def write_drive(
         logits_dtype=logits_dtype,
         compress_perception=compress_perception,
         progress=progress,
+        taxonomy=tax,
+        prefetched=first,
     )
-    finish_drive(folder, dataset, written, taxonomy=taxonomy, source=source)
+    finish_drive(folder, dataset, written, taxonomy=tax, source=source)
     return folder
 
 
