@@ -43,6 +43,34 @@ def test_class_mapping_follows_spec_ids():
         mapillary_v2_lut(extra_ids={"sign": [21]})
 
 
+def test_class_mapping_is_by_name_and_refuses_classes_it_does_not_cover(tmp_path):
+    from uplam.classes import ClassTaxonomy
+
+    # the paper's names in another order: the ids follow the taxonomy
+    names = ("light", "sign", "marking", "drivable")
+    reordered = ClassTaxonomy.from_specs([(n, (i, i, i), i < 2) for i, n in enumerate(names)])
+    lut = mapillary_v2_lut(reordered)
+    assert lut[21] == 3 and lut[40] == 2 and lut[100] == 1 and lut[92] == 0
+    custom = ClassTaxonomy.from_specs([("road", (1, 1, 1), False), ("sign", (2, 2, 2), True)])
+    with pytest.raises(ValueError, match=r"no Mapillary labels for classes \['road'\]"):
+        mapillary_v2_lut(custom)  # the default ids name drivable, marking, light: refused
+    with pytest.raises(ValueError, match=r"\['marking'\], which are not classes"):
+        mapillary_v2_lut(custom, {"road": [21], "sign": [100], "marking": [40]})
+    ids = {"road": [21], "sign": list(range(96, 104))}
+    lut = mapillary_v2_lut(custom, ids)
+    assert lut[21] == 0 and lut[100] == 1 and lut[40] == VOID_ID
+    expected = make_mapillary_v2(tmp_path)
+    ds = MapillaryVistasV2(tmp_path, taxonomy=custom, class_ids=ids)
+    assert ds.taxonomy == custom
+    paper = expected[0]["classes"]
+    want = np.where(
+        paper == PAPER_TAXONOMY.id_of("drivable"),
+        0,
+        np.where(paper == PAPER_TAXONOMY.id_of("sign"), 1, VOID_ID),
+    )
+    np.testing.assert_array_equal(ds[0].classes, want)
+
+
 @pytest.mark.parametrize("annotation", ["instances", "panoptic"])
 def test_mapillary_reader_on_v2_layout(tmp_path, annotation):
     expected = make_mapillary_v2(tmp_path)

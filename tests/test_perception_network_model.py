@@ -449,3 +449,79 @@ def test_a_checkpoint_of_other_classes_is_refused_by_uplam_map(tmp_path):
     other = ClassTaxonomy.from_records(swapped)
     with pytest.raises(ValueError, match="--perception checkpoint:x: its classes"):
         check_taxonomy(provider, other, "--perception checkpoint:x")
+
+
+NINE_CLASSES = "classes:\n" + "".join(
+    f"  - {{name: k{i}, color: [{10 * i}, 20, 30], is_thing: {str(i < 2).lower()}}}\n"
+    for i in range(9)
+)
+
+
+def test_train_cli_refuses_classes_the_mapillary_mapping_does_not_cover(tmp_path):
+    from typer.testing import CliRunner
+
+    from uplam.cli.app import app
+
+    data = tmp_path / "mvd"
+    make_mapillary_v2(data, "training", n_images=1)
+    cfg = tmp_path / "nine.yaml"
+    cfg.write_text(NINE_CLASSES)
+    out = tmp_path / "r"
+    args = ["train", "--data", str(data), "--format", "mapillary-v2", "--out", str(out)]
+    res = CliRunner().invoke(app, [*args, "--config", str(cfg), "--no-progress"])
+    assert res.exit_code == 2, res.output
+    errors = [line for line in res.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "the paper's classes (drivable, marking, sign, light)" in errors[0]
+    assert "class_ids=" in errors[0] and "k0, k1" in errors[0]
+    assert not out.exists()  # no run folder
+
+
+def test_train_refuses_a_source_of_other_classes(tmp_path):
+    from uplam.perception.mapillary import MapillaryVistasV2
+
+    make_mapillary_v2(tmp_path / "mvd", "training", n_images=1)
+    config = uplam.UplamConfig.model_validate(
+        {"classes": [{"name": f"k{i}", "color": [i, 0, 0]} for i in range(9)]}
+    )
+    with pytest.raises(ValueError, match=r"train_source: its classes \(drivable.*differ from"):
+        train(config, MapillaryVistasV2(tmp_path / "mvd"), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_cli_compares_a_synthetic_drives_classes_with_the_configuration(tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from simulation_support import small_config
+    from uplam.cli.app import app
+    from uplam.datasets.folder import write_drive
+    from uplam.simulation import SyntheticDrive
+
+    drive = write_drive(SyntheticDrive(small_config(seed=1, frames=2)), tmp_path / "drive")
+    nine = tmp_path / "drive9"
+    shutil.copytree(drive, nine)
+    meta = json.loads((nine / "meta.json").read_text())
+    meta["taxonomy"] = [
+        {"name": f"k{i}", "color": [10 * i, 20, 30], "is_thing": i < 2} for i in range(9)
+    ]
+    (nine / "meta.json").write_text(json.dumps(meta))
+    cfg = tmp_path / "nine.yaml"
+    cfg.write_text(NINE_CLASSES)
+    runner = CliRunner()
+    for data, config in ((drive, ["--config", str(cfg)]), (nine, [])):
+        out = tmp_path / f"r_{data.name}"
+        args = ["train", "--data", str(data), "--format", "synthetic", "--out", str(out)]
+        res = runner.invoke(app, [*args, *config, "--no-progress"])
+        assert res.exit_code == 2, res.output
+        errors = [line for line in res.output.splitlines() if line.startswith("error:")]
+        assert len(errors) == 1, res.output
+        assert f"{data}: its classes (" in errors[0]
+        assert "differ from the configuration's" in errors[0]
+        assert not out.exists()  # no run folder
+    # a validation drive is compared too
+    out = tmp_path / "r_val"
+    args = ["train", "--data", str(drive), "--val-data", str(nine), "--format", "synthetic"]
+    res = runner.invoke(app, [*args, "--out", str(out), "--no-progress"])
+    assert res.exit_code == 2 and f"{nine}: its classes (k0" in res.output, res.output
+    assert not out.exists()

@@ -6,12 +6,15 @@ torch is imported only when the command runs, so the CLI starts without it.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from uplam.cli.options import ConfigFileOption, OverridesOption, os_error_text, refused
 from uplam.config import ConfigError, load_config
+
+if TYPE_CHECKING:
+    from uplam.classes import ClassTaxonomy
 
 
 def _needs_torch() -> None:
@@ -21,6 +24,26 @@ def _needs_torch() -> None:
     except ImportError as exc:
         typer.echo(
             f"error: uplam train needs the torch extra ({exc}); pip install 'uplam[torch]'",
+            err=True,
+        )
+        raise typer.Exit(code=2) from None
+
+
+def _check_mapillary_classes(taxonomy: ClassTaxonomy) -> None:
+    """Refuse (status 2) a configuration whose classes the built-in Mapillary mapping does not
+    cover: the command has no way to map Mapillary labels to other classes."""
+    from uplam.perception.mapillary import MAPILLARY_V2_CLASS_IDS, mapillary_v2_lut
+
+    try:
+        mapillary_v2_lut(taxonomy)
+    except ValueError:
+        typer.echo(
+            "error: --format mapillary-v2 maps Mapillary labels to the paper's classes ("
+            f"{', '.join(MAPILLARY_V2_CLASS_IDS)}) only, by name; the configuration's classes "
+            f"are {', '.join(taxonomy.names)}. For other classes train from Python: "
+            "uplam.perception.training.train(config, MapillaryVistasV2(root, "
+            "taxonomy=config.taxonomy(), class_ids={class name: [label ids]}), run_dir) "
+            "(uplam.perception.mapillary; docs/perception-network.md)",
             err=True,
         )
         raise typer.Exit(code=2) from None
@@ -61,6 +84,7 @@ def train(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
     _needs_torch()
+    from uplam.data.dataset import check_taxonomy
     from uplam.io import create_run_dir, discard_run_dir
     from uplam.perception.inference import resolve_device
     from uplam.perception.training import FORMATS, open_training_source
@@ -69,12 +93,17 @@ def train(
     if fmt not in FORMATS:
         typer.echo(f"error: --format: expected one of {', '.join(FORMATS)}, got {fmt!r}", err=True)
         raise typer.Exit(code=2)
+    taxonomy = cfg.taxonomy()
+    if fmt == "mapillary-v2":
+        _check_mapillary_classes(taxonomy)
     try:
-        source = open_training_source(data, fmt, "training")
+        source = open_training_source(data, fmt, "training", taxonomy)
+        check_taxonomy(source, taxonomy, str(data))
         if val_data is not None:
-            val = open_training_source(val_data, fmt, "validation")
+            val = open_training_source(val_data, fmt, "validation", taxonomy)
+            check_taxonomy(val, taxonomy, str(val_data))
         elif fmt == "mapillary-v2" and (data / "validation").is_dir():
-            val = open_training_source(data, fmt, "validation")
+            val = open_training_source(data, fmt, "validation", taxonomy)
         else:
             val = None
         if resume is not None:

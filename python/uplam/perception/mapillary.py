@@ -1,4 +1,5 @@
-"""Mapillary Vistas v2.0 reader (the paper's training data), mapped to the paper's classes.
+"""Mapillary Vistas v2.0 reader (the paper's training data), mapped to the paper's classes
+(other classes: ``class_ids``, see :func:`mapillary_v2_lut`).
 
 Folder layout of the official download (``<root>`` holds ``config_v2.0.json``)::
 
@@ -107,17 +108,30 @@ def mapillary_v2_lut(
 ) -> np.ndarray:
     """(65536,) uint8 lookup table: Mapillary v2.0 label id -> class id of ``taxonomy``.
 
-    Unlisted ids map to ``VOID_ID``. ``class_ids`` names classes of the taxonomy; every class
-    of the taxonomy must be listed (a class without training pixels cannot be learned).
+    ``class_ids`` maps class names to label ids (``extra_ids`` adds ids to it); classes are
+    matched by name, so the ids follow the taxonomy's order. It must name every class of the
+    taxonomy (a class without training pixels cannot be learned) and no other name
+    (ValueError). Every label id not listed maps to ``VOID_ID``; a label id given to two
+    classes is refused. The default, :data:`MAPILLARY_V2_CLASS_IDS` (SPEC 1), names the
+    paper's four classes (drivable, marking, sign, light), so it covers a taxonomy of exactly
+    those names (in any order, with any colors and thing flags) and nothing else: other
+    classes need ``class_ids`` naming each of them.
     """
     lut = np.full(65536, VOID_ID, dtype=np.uint8)
     table: dict[str, list[int]] = {k: list(v) for k, v in class_ids.items()}
     for name, ids in (extra_ids or {}).items():
         table.setdefault(name, []).extend(int(i) for i in ids)
     missing = [n for n in taxonomy.names if n not in table]
-    if missing:
+    unknown = [n for n in table if n not in taxonomy.names]
+    if missing or unknown:
+        parts = []
+        if missing:
+            parts.append(f"no Mapillary labels for classes {missing}")
+        if unknown:
+            parts.append(f"labels given to {unknown}, which are not classes of the taxonomy")
         raise ValueError(
-            f"class mapping: no Mapillary labels for classes {missing}; give them in class_ids"
+            f"class mapping: {'; '.join(parts)} (taxonomy: {', '.join(taxonomy.names)}); "
+            "give class_ids naming each class of the taxonomy"
         )
     seen: dict[int, str] = {}
     for name, ids in table.items():
@@ -186,7 +200,8 @@ class MapillaryVistasV2:
     split: ``"training"`` or ``"validation"``.
     annotation: ``"instances"`` (16-bit instance PNGs), ``"panoptic"`` (panoptic PNG + JSON) or
         ``"auto"`` (instances where that folder exists, else panoptic).
-    taxonomy, extra_ids: target classes; see :func:`mapillary_v2_lut`.
+    taxonomy, class_ids, extra_ids: target classes and the label ids of each; see
+        :func:`mapillary_v2_lut` (the default ids cover the paper's classes only).
     """
 
     def __init__(
@@ -196,6 +211,7 @@ class MapillaryVistasV2:
         annotation: Annotation = "auto",
         taxonomy: ClassTaxonomy = PAPER_TAXONOMY,
         extra_ids: Mapping[str, Sequence[int]] | None = None,
+        class_ids: Mapping[str, Sequence[int]] = MAPILLARY_V2_CLASS_IDS,
     ) -> None:
         self.root = Path(root)
         if split not in SPLITS:
@@ -208,7 +224,7 @@ class MapillaryVistasV2:
         _check_config(self.root)
         self.split = split
         self.taxonomy = taxonomy
-        self._lut = mapillary_v2_lut(taxonomy, extra_ids=extra_ids)
+        self._lut = mapillary_v2_lut(taxonomy, class_ids, extra_ids)
         self._thing_lut = np.isin(self._lut, np.asarray(taxonomy.thing_ids, dtype=np.uint8))
         self._images_dir = base / "images"
         ann = base / "v2.0"

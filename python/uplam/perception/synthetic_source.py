@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from uplam.classes import ClassTaxonomy
 from uplam.data.dataset import Dataset
 from uplam.perception.samples import SegmentationSample
 
@@ -72,6 +73,13 @@ class DriveLabelSource:
             tuple(range(len(dataset))) if frames is None else tuple(int(f) for f in frames)
         )
         self._image = getattr(dataset, "image", None) or getattr(dataset, "read_image", None)
+
+    @property
+    def taxonomy(self) -> ClassTaxonomy | None:
+        """The classes of the drive's labels when the drive declares them (its ``taxonomy``,
+        e.g. a drive folder's meta.json), else None."""
+        declared = getattr(self.dataset, "taxonomy", None)
+        return declared if isinstance(declared, ClassTaxonomy) else None
 
     def __len__(self) -> int:
         return len(self.frames) * len(self.cameras)

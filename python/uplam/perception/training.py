@@ -34,9 +34,10 @@ from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 from tqdm.auto import tqdm
 
-from uplam.classes import VOID_ID, ClassTaxonomy
+from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy
 from uplam.config.models import UplamConfig
 from uplam.config.training import TrainingConfig
+from uplam.data.dataset import check_taxonomy
 from uplam.io.atomic import atomic_write_text
 from uplam.perception.augment import random_scale_crop_flip, resize_sample
 from uplam.perception.checkpoint import (
@@ -222,6 +223,11 @@ def train(
     """
     cfg = config.training
     taxonomy = config.taxonomy()
+    # a source that declares its classes (a drive's meta.json, a Mapillary mapping) must have
+    # the configuration's: its label ids would be read as other classes
+    check_taxonomy(train_source, taxonomy, "train_source")
+    if val_source is not None:
+        check_taxonomy(val_source, taxonomy, "val_source")
     dev = resolve_device(device)
     run = Path(run_dir)
     (run / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -392,12 +398,24 @@ def train(
     return result
 
 
-def open_training_source(data: str | Path, fmt: str, split: str = "training") -> SampleSource:
-    """The labelled samples of ``data`` in format ``mapillary-v2`` or ``synthetic``."""
+def open_training_source(
+    data: str | Path,
+    fmt: str,
+    split: str = "training",
+    taxonomy: ClassTaxonomy | None = None,
+) -> SampleSource:
+    """The labelled samples of ``data`` in format ``mapillary-v2`` or ``synthetic``.
+
+    ``taxonomy`` (default: the paper's) is the classes Mapillary labels are mapped to, by
+    name with the default label ids of :func:`~uplam.perception.mapillary.mapillary_v2_lut`,
+    which cover the paper's classes only (ValueError otherwise; build a
+    ``MapillaryVistasV2(..., class_ids=...)`` for others). A synthetic drive carries its own
+    classes (its meta.json, the source's ``taxonomy``); :func:`train` compares them.
+    """
     if fmt == "mapillary-v2":
         from uplam.perception.mapillary import MapillaryVistasV2
 
-        return MapillaryVistasV2(data, split=split)
+        return MapillaryVistasV2(data, split=split, taxonomy=taxonomy or PAPER_TAXONOMY)
     if fmt == "synthetic":
         from uplam.perception.synthetic_source import open_synthetic_folder
 
