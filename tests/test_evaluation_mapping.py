@@ -281,3 +281,30 @@ def test_map_ground_truth_and_taxonomy_of_other_classes_are_refused():
 @dataclass
 class ProbabilityLayers(Layers):
     probabilities: np.ndarray
+
+
+def test_a_map_without_probabilities_of_other_classes_is_refused(tmp_path):
+    from mapping_helpers import TinyDriveLoader
+    from uplam.evaluation.map_scores import subset_mious
+    from uplam.mapping import MapBuilder
+
+    drive = TinyDriveLoader(tmp_path, frames=2)
+    builder = MapBuilder()
+    for i in range(len(drive)):
+        builder.integrate(drive[i], pose_world_vehicle=drive.gt_poses[i])
+    pm = builder.map
+    layers = pm.layers("evidential", probabilities=False)
+    assert layers.probabilities is None and layers.num_classes == 4
+    gt = GroundTruthMap(layers.window, layers.classes, np.zeros_like(layers.instances))
+    assert evaluate_map(layers, layers.window, pm.landmarks, gt, PAPER_TAXONOMY).miou == 1.0
+    # a taxonomy of one more class: every id of the map is in its range, only the map's
+    # class count tells (it scored before)
+    five = ClassTaxonomy.from_specs(
+        [(c.name, c.color, c.is_thing) for c in PAPER_TAXONOMY.classes] + [("x", (1, 2, 3), True)]
+    )
+    with pytest.raises(ValueError, match=r"layers: 4 classes, the taxonomy has 5 \(drivable"):
+        evaluate_map(layers, layers.window, pm.landmarks, gt, five)
+    with pytest.raises(ValueError, match="layers: 4 classes, the taxonomy has 5"):
+        subset_mious(layers, layers.window, gt, five)
+    with pytest.raises(ValueError, match="layers: 4 classes, the taxonomy has 5"):
+        evaluate_map(pm.layers("latest"), layers.window, pm.landmarks, gt, five)

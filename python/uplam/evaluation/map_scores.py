@@ -161,6 +161,22 @@ def _on_ground_truth(
     return classes, counts, uncertainty, (counts > 0) & ground_truth.known
 
 
+def check_layer_classes(layers: MapLayersLike, taxonomy: ClassTaxonomy) -> None:
+    """Raise ValueError when ``layers`` state a class count other than ``taxonomy``'s: their
+    ``num_classes`` (``PanopticMap.layers`` and the tile store's set it, with or without
+    probabilities), else the last axis of their ``probabilities``. Layers that state neither
+    pass."""
+    stated = getattr(layers, "num_classes", None)
+    probabilities = getattr(layers, "probabilities", None)
+    if stated is None and probabilities is not None:
+        stated = probabilities.shape[-1]
+    if stated is not None and int(stated) != taxonomy.num_classes:
+        raise ValueError(
+            f"layers: {int(stated)} classes, the taxonomy has {taxonomy.num_classes} "
+            f"({', '.join(taxonomy.names)})"
+        )
+
+
 def evaluate_map(
     layers: MapLayersLike,
     window: GridWindow,
@@ -175,15 +191,16 @@ def evaluate_map(
 ) -> MapScores:
     """Score one map's layers (over ``window``) against ``ground_truth``.
 
-    The layers, the ground truth and ``taxonomy`` must have the same classes (ValueError
-    otherwise).
+    The layers, the ground truth and ``taxonomy`` must have the same classes. What is checked
+    (ValueError): layers that state their class count, as ``PanopticMap.layers`` does with or
+    without probabilities (``num_classes``, else the last axis of ``probabilities``), must
+    state ``taxonomy``'s (:func:`check_layer_classes`); and on the evaluated cells every class
+    id, of the layers and of the ground truth, must be below ``taxonomy.num_classes`` or be
+    ``VOID_ID`` (:func:`~uplam.evaluation.semantic.semantic_iou`). Hand-made layers that state
+    no class count are checked by those ids alone, which cannot tell a taxonomy of more
+    classes than the map's (nor a ground truth of fewer).
     """
-    probabilities = getattr(layers, "probabilities", None)
-    if probabilities is not None and probabilities.shape[-1] != taxonomy.num_classes:
-        raise ValueError(
-            f"layers: {probabilities.shape[-1]} classes, the taxonomy has "
-            f"{taxonomy.num_classes} ({', '.join(taxonomy.names)})"
-        )
+    check_layer_classes(layers, taxonomy)
     gw = ground_truth.window
     classes, _, uncertainty, evaluate = _on_ground_truth(layers, window, ground_truth)
     instances = align_to_window(layers.instances, window, gw, 0)
@@ -277,8 +294,10 @@ def subset_mious(
     ``min_count`` measurements, and those with ``u~ < max_uncertainty``.
 
     A diagnostic, not a SPEC 5 metric: it says whether the errors of a map sit in the cells
-    it saw once or marked uncertain (share = subset cells / evaluated cells).
+    it saw once or marked uncertain (share = subset cells / evaluated cells). The classes are
+    checked as by :func:`evaluate_map`.
     """
+    check_layer_classes(layers, taxonomy)
     classes, counts, uncertainty, evaluate = _on_ground_truth(layers, window, ground_truth)
     total = int(evaluate.sum())
     out = []

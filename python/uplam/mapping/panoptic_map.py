@@ -46,7 +46,8 @@ class MapLayers:
 
     probabilities: (ny, nx, K) float32, or None when not requested; classes: (ny, nx) uint8
     (``VOID_ID`` unobserved); uncertainty: (ny, nx) float32 (1.0 unobserved); counts:
-    (ny, nx) uint32 measurements; instances: (ny, nx) int32 landmark ids (0 = none).
+    (ny, nx) uint32 measurements; instances: (ny, nx) int32 landmark ids (0 = none);
+    num_classes: K, the map's class count (also without probabilities; None when unknown).
     """
 
     window: GridWindow
@@ -56,6 +57,7 @@ class MapLayers:
     uncertainty: np.ndarray
     counts: np.ndarray
     instances: np.ndarray
+    num_classes: int | None = None
 
     @property
     def observed(self) -> np.ndarray:
@@ -265,6 +267,7 @@ class PanopticMap:
             uncertainty=u,
             counts=n,
             instances=i,
+            num_classes=self.taxonomy.num_classes,
         )
 
     def cells(self, method: str = "evidential", *, probabilities: bool = True) -> SparseCells:
