@@ -257,6 +257,30 @@ def test_overview_pools_the_highest_class_and_reads_only_near_the_path():
         sparse.classes_in(GridWindow(0, 0, 2, 2, 0.2))
 
 
+def test_overview_keeps_thing_classes_visible_in_any_class_order():
+    from uplam.classes import PAPER_TAXONOMY, ClassTaxonomy
+    from uplam.localization.plots import map_overview
+
+    dense = random_map(5, nx=64, ny=40, ix0=-20, iy0=8)
+    region = GridWindow(-24, 4, 72, 48, 0.1)
+    near = np.array([[0.0, 2.0]])
+    full, _ = map_overview(dense, region, near, max_side=100, near_m=100.0)
+    blocks = full.reshape(12, 4, 18, 4).swapaxes(1, 2).reshape(12, 18, 16)
+    # the paper's taxonomy (things sign 2, light 3 above the stuff): the old rule, highest id
+    old = np.where(blocks == VOID_ID, -1, blocks.astype(int)).max(axis=2)
+    old = np.where(old < 0, VOID_ID, old)
+    paper, _ = map_overview(dense, region, near, max_side=18, near_m=100.0, taxonomy=PAPER_TAXONOMY)
+    np.testing.assert_array_equal(paper, old)
+    # things first (0 and 2 here), then stuff (1, 3), each by id: a landmark wins its block
+    tax = ClassTaxonomy.from_specs([(f"c{i}", (i, i, i), i in (0, 2)) for i in range(4)])
+    rank = np.select([blocks == 2, blocks == 0, blocks == 3, blocks == 1], [4, 3, 2, 1], 0)
+    best = rank.max(axis=2)
+    want = np.choose(best, [VOID_ID, 1, 3, 0, 2]).astype(np.uint8)
+    got, _ = map_overview(dense, region, near, max_side=18, near_m=100.0, taxonomy=tax)
+    np.testing.assert_array_equal(got, want)
+    assert np.any((want == 0) & (old == 3))  # a thing the highest-id rule hid
+
+
 def test_trajectory_figure_survives_a_run_lost_far_away(tmp_path):
     from uplam.classes import PAPER_TAXONOMY
     from uplam.localization import FilterStats, LocalizationRun

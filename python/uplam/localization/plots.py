@@ -61,10 +61,14 @@ def map_overview(
     max_side: int = 1600,
     near_m: float = 60.0,
     chunk_cells: int = 2048,
+    taxonomy: ClassTaxonomy | None = None,
 ) -> tuple[np.ndarray, int]:
     """The classes of ``region`` at most ``max_side`` pixels a side: one pixel per ``s x s``
-    cells, the highest class id among them (so thin markings and small landmarks stay
-    visible; ``VOID_ID`` only where all are void). Only the parts within ``near_m`` of the
+    cells, the class of highest priority among them: a thing class of ``taxonomy`` before any
+    stuff class, and within each the highest class id (so small landmarks stay visible in any
+    taxonomy, and thin stuff such as markings where its id is above the surface's; without
+    ``taxonomy`` every class counts as stuff: the highest id wins; ``VOID_ID`` only where all
+    are void). Only the parts within ``near_m`` of the
     points ``near_xy (N, 2)`` (world meters) are read, in chunks of ``chunk_cells`` cells a
     side, so a long drive through a large map (a tile store) reads its corridor, not the box.
 
@@ -76,6 +80,14 @@ def map_overview(
     nx, ny = -(-region.nx // stride) * stride, -(-region.ny // stride) * stride
     span = max(stride, (chunk_cells // stride) * stride)
     image = np.full((ny // stride, nx // stride), VOID_ID, np.uint8)
+    # rank per class id: 0 void, 1 + id for stuff, 257 + id for things; back by `classes_of`
+    rank_of = np.arange(1, 257, dtype=np.int16)
+    rank_of[VOID_ID] = 0
+    if taxonomy is not None:
+        things = np.asarray(taxonomy.thing_ids, dtype=np.int64)
+        rank_of[things] += 256
+    class_of = np.full(513, VOID_ID, np.uint8)
+    class_of[rank_of[rank_of > 0]] = np.flatnonzero(rank_of > 0).astype(np.uint8)
     pts = np.asarray(near_xy, dtype=np.float64).reshape(-1, 2)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     reach = int(np.ceil(near_m / res))
@@ -97,12 +109,12 @@ def map_overview(
             region.ix0 + x0, region.iy0 + y0, min(span, nx - x0), min(span, ny - y0), res
         )
         classes = global_map.classes_in(w)
-        rank = np.where(classes == VOID_ID, 0, classes.astype(np.int16) + 1)
+        rank = rank_of[classes]
         h, wd = rank.shape
         pooled = rank.reshape(h // stride, stride, wd // stride, stride).max(axis=(1, 3))
-        image[y0 // stride : (y0 + h) // stride, x0 // stride : (x0 + wd) // stride] = np.where(
-            pooled == 0, VOID_ID, pooled - 1
-        ).astype(np.uint8)
+        image[y0 // stride : (y0 + h) // stride, x0 // stride : (x0 + wd) // stride] = class_of[
+            pooled
+        ]
     return image, stride
 
 
@@ -142,7 +154,7 @@ def plot_trajectories_on_map(
     lo = np.clip(lo, [e.ix0 - grow, e.iy0 - grow], [e.ix0 + e.nx + grow, e.iy0 + e.ny + grow])
     hi = np.clip(hi, lo, [e.ix0 + e.nx + grow, e.iy0 + e.ny + grow])
     region = GridWindow(int(lo[0]), int(lo[1]), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1), res)
-    image, stride = map_overview(global_map, region, xy, max_side=max_side)
+    image, stride = map_overview(global_map, region, xy, max_side=max_side, taxonomy=taxonomy)
     x0, y0 = region.ix0 * res, region.iy0 * res
     extent = (x0, x0 + image.shape[1] * stride * res, y0, y0 + image.shape[0] * stride * res)
     aspect = image.shape[0] / max(image.shape[1], 1)
