@@ -63,7 +63,10 @@ class AugmentedPoints:
 
     points: (M, 3) float32 x, y, z in the LiDAR frame (meters).
     alpha: (M, K) float32 Dirichlet parameters of the chosen pixel.
-    uncertainty: (M,) float32 u = K / S of that pixel.
+    uncertainty: (M,) float32 u = K / S of that pixel (it chose the camera). The map does not
+        read it: ``MapBuilder.integrate_points`` uses ``alpha`` alone and every aggregator
+        recomputes its uncertainty from its own cell state (``latest``: u = K / S of the
+        stored alpha), so a value changed here changes no map.
     instance: (M,) int32 instance id l of that pixel (0 = none; ids are per camera image).
     log_odds: (M, K) float32 ``log(q / (1 - q))`` of the softmax probabilities q of that
         pixel's logits, clamped to +-``LOG_ODDS_MAX`` (:func:`pixel_log_odds`).
