@@ -142,7 +142,8 @@ impl PyPanopticGrid {
         PyArray1::from_slice(py, self.inner.timestamps())
     }
 
-    /// A deep copy.
+    /// An independent copy. Tiles are copy-on-write: this takes O(tiles) time and no cell
+    /// memory; a tile is copied when either grid first changes it.
     fn copy(&self, py: Python<'_>) -> Self {
         py.detach(|| self.clone())
     }

@@ -15,6 +15,8 @@
 //! any cell changes. Bad values inside the arrays (non-finite coordinates, alpha < 1,
 //! non-finite log-odds) only skip their point, which is counted as invalid.
 
+use std::sync::Arc;
+
 use nalgebra::IsometryMatrix3;
 use rayon::prelude::*;
 
@@ -163,12 +165,19 @@ pub struct RawCells {
     pub instances: Vec<i32>,
 }
 
-/// The grid. Cloning copies every tile.
+/// The grid.
+///
+/// Tiles are copy-on-write: cloning a grid clones a reference to each tile (O(tiles), no
+/// cell is copied), and a tile is copied only when one of the grids holding it changes it
+/// ([`Arc::make_mut`], once per changed tile per call). A clone therefore costs memory in
+/// proportion to the tiles written after it, not to the whole map.
 #[derive(Clone, Debug)]
 pub struct PanopticGrid {
     params: GridParams,
     layout: Layout,
-    tiles: Vec<Tile>,
+    tiles: Vec<Arc<Tile>>,
+    /// Sum of `Tile::len` over `tiles`, kept by every path that adds cells.
+    num_cells: usize,
     tile_lookup: FxHashMap<(i64, i64), u32>,
     timestamps: Vec<f64>,
     timestamp_lookup: FxHashMap<u64, u32>,
@@ -185,6 +194,7 @@ impl PanopticGrid {
             layout: Layout::new(params.num_classes),
             params,
             tiles: Vec::new(),
+            num_cells: 0,
             tile_lookup: FxHashMap::default(),
             timestamps: Vec::new(),
             timestamp_lookup: FxHashMap::default(),
@@ -195,13 +205,30 @@ impl PanopticGrid {
         self.params
     }
 
-    /// Number of observed cells.
+    /// Number of observed cells (a running count, O(1)).
     pub fn num_cells(&self) -> usize {
-        self.tiles.iter().map(Tile::len).sum()
+        self.num_cells
     }
 
     pub fn num_tiles(&self) -> usize {
         self.tiles.len()
+    }
+
+    /// Tiles that are the same allocation in both grids, at the same index (copy-on-write
+    /// tests).
+    #[cfg(test)]
+    pub(super) fn tiles_shared_with(&self, other: &PanopticGrid) -> usize {
+        self.tiles
+            .iter()
+            .zip(&other.tiles)
+            .filter(|(a, b)| Arc::ptr_eq(a, b))
+            .count()
+    }
+
+    /// The cell count summed over the tiles, which the running count must equal (tests).
+    #[cfg(test)]
+    pub(super) fn num_cells_summed(&self) -> usize {
+        self.tiles.iter().map(|t| t.len()).sum()
     }
 
     /// Distinct timestamps of the measurements integrated so far, in first-seen order.
@@ -209,14 +236,21 @@ impl PanopticGrid {
         &self.timestamps
     }
 
-    /// Bytes of everything the grid owns: tiles (slot indexes, record pages, instance lists),
+    /// Bytes of everything the grid holds: tiles (slot indexes, record pages, instance lists),
     /// the tile hash map and the timestamp table. Hash maps count `capacity * (entry + 1)`,
     /// the control byte per bucket of the SwissTable layout.
+    ///
+    /// A tile shared with another grid (a clone not yet written to, see [`PanopticGrid`]) is
+    /// counted in full in every grid that holds it, so this is the memory the grid would own
+    /// alone; the sum over grids that share tiles exceeds what the process allocated.
     pub fn memory_bytes(&self) -> usize {
         let tiles: usize = self.tiles.iter().map(|t| t.heap_bytes(&self.layout)).sum();
+        // a tile lives in its own allocation beside the Arc's two reference counts
+        let per_tile = std::mem::size_of::<Tile>() + 2 * std::mem::size_of::<usize>();
         std::mem::size_of::<Self>()
             + tiles
-            + self.tiles.capacity() * std::mem::size_of::<Tile>()
+            + self.tiles.len() * per_tile
+            + self.tiles.capacity() * std::mem::size_of::<Arc<Tile>>()
             + self.tile_lookup.capacity() * (std::mem::size_of::<((i64, i64), u32)>() + 1)
             + self.timestamps.capacity() * 8
             + self.timestamp_lookup.capacity() * (std::mem::size_of::<(u64, u32)>() + 1)
@@ -245,7 +279,7 @@ impl PanopticGrid {
         let next = self.tiles.len() as u32;
         let idx = *self.tile_lookup.entry((tx, ty)).or_insert(next);
         if idx == next {
-            self.tiles.push(Tile::new(tx, ty, cells));
+            self.tiles.push(Arc::new(Tile::new(tx, ty, cells)));
         }
         idx as usize
     }
@@ -339,14 +373,14 @@ impl PanopticGrid {
         }
 
         let ts_index = self.register_timestamp(input.timestamp)?;
-        let mut group_of_tile = vec![INVALID; self.tiles.len() + group_tiles.len()];
-        for (g, &(tx, ty)) in group_tiles.iter().enumerate() {
-            let ti = self.tile_index_or_insert(tx, ty);
-            if ti >= group_of_tile.len() {
-                group_of_tile.resize(ti + 1, INVALID);
-            }
-            group_of_tile[ti] = g as u32;
-        }
+        // (tile index, group) of the frame's tiles, sorted by tile index: borrowing them costs
+        // in proportion to the frame's tiles, not the map's
+        let mut frame_tiles: Vec<(usize, usize)> = group_tiles
+            .iter()
+            .enumerate()
+            .map(|(g, &(tx, ty))| (self.tile_index_or_insert(tx, ty), g))
+            .collect();
+        frame_tiles.sort_unstable();
 
         // (3) update the cells, one task per tile
         let layout = self.layout;
@@ -358,26 +392,33 @@ impl PanopticGrid {
         };
         let order = &order;
         let offsets = &offsets;
-        let mut work: Vec<(&mut Tile, &[(u32, u32)])> = self
-            .tiles
-            .iter_mut()
-            .enumerate()
-            .filter_map(|(ti, tile)| {
-                let g = *group_of_tile.get(ti)?;
-                (g != INVALID).then(|| (tile, &order[offsets[g as usize]..offsets[g as usize + 1]]))
-            })
+        let indices: Vec<usize> = frame_tiles.iter().map(|&(ti, _)| ti).collect();
+        let mut work: Vec<(&mut Arc<Tile>, &[PointRun])> = disjoint_mut(&mut self.tiles, &indices)
+            .into_iter()
+            .zip(&frame_tiles)
+            .map(|(tile, &(_, g))| (tile, &order[offsets[g]..offsets[g + 1]]))
             .collect();
         // the tiles with the most points first: the pool's last tasks are then small ones
         work.sort_by_cached_key(|(_, runs)| {
             std::cmp::Reverse(runs.iter().map(|&(_, len)| u64::from(len)).sum::<u64>())
         });
-        let stats = work
+        let (stats, added) = work
             .into_par_iter()
             .map_init(
                 || TileScratch::new(layout.k),
-                |scratch, (tile, runs)| integrate_tile(tile, &layout, runs, &frame, scratch),
+                |scratch, (tile, runs)| {
+                    // copy-on-write, once per tile: a tile still shared with a clone is copied
+                    let tile = Arc::make_mut(tile);
+                    let before = tile.len();
+                    let stats = integrate_tile(tile, &layout, runs, &frame, scratch);
+                    (stats, tile.len() - before)
+                },
             )
-            .reduce(IntegrateStats::default, IntegrateStats::add);
+            .reduce(
+                || (IntegrateStats::default(), 0),
+                |a, b| (a.0.add(b.0), a.1 + b.1),
+            );
+        self.num_cells += added;
         Ok(IntegrateStats { invalid, ..stats })
     }
 
@@ -440,29 +481,34 @@ impl PanopticGrid {
             .iter()
             .map(|&t| self.register_timestamp(t))
             .collect::<Result<_>>()?;
-        let mut src_of_dst = vec![INVALID; self.tiles.len() + other.tiles.len()];
-        for (si, src) in other.tiles.iter().enumerate() {
-            let di = self.tile_index_or_insert(src.tx, src.ty);
-            if di >= src_of_dst.len() {
-                src_of_dst.resize(di + 1, INVALID);
-            }
-            src_of_dst[di] = si as u32;
-        }
+        // (destination tile, source tile), sorted by destination
+        let mut pairs: Vec<(usize, usize)> = other
+            .tiles
+            .iter()
+            .enumerate()
+            .map(|(si, src)| (self.tile_index_or_insert(src.tx, src.ty), si))
+            .collect();
+        pairs.sort_unstable();
+        let indices: Vec<usize> = pairs.iter().map(|&(di, _)| di).collect();
         let timestamps = &self.timestamps;
         let ts_map = &ts_map;
         let remap = &remap;
-        let work: Vec<(&mut Tile, &Tile)> = self
-            .tiles
-            .iter_mut()
-            .enumerate()
-            .filter_map(|(di, dst)| {
-                let si = *src_of_dst.get(di)?;
-                (si != INVALID).then(|| (dst, &other.tiles[si as usize]))
-            })
+        let work: Vec<(&mut Arc<Tile>, &Tile)> = disjoint_mut(&mut self.tiles, &indices)
+            .into_iter()
+            .zip(&pairs)
+            .map(|(dst, &(_, si))| (dst, &*other.tiles[si]))
             .collect();
-        work.into_par_iter().for_each(|(dst, src)| {
-            merge_tile(dst, src, &layout, ts_map, timestamps, remap);
-        });
+        let added: usize = work
+            .into_par_iter()
+            .map(|(dst, src)| {
+                // copy-on-write, once per tile
+                let dst = Arc::make_mut(dst);
+                let before = dst.len();
+                merge_tile(dst, src, &layout, ts_map, timestamps, remap);
+                dst.len() - before
+            })
+            .sum();
+        self.num_cells += added;
         Ok(())
     }
 
@@ -470,15 +516,25 @@ impl PanopticGrid {
     /// listed keep their value), e.g. after the landmark table was consolidated. A cell keeps
     /// one id, so renaming several ids to one never needs a choice. Fails without changing
     /// the grid when `remap` is malformed.
+    ///
+    /// Only tiles that hold a renamed id are written, so on a clone (copy-on-write) this
+    /// copies the tiles with landmarks that change, not the map.
     pub fn remap_instances(&mut self, remap: &[(i32, i32)]) -> Result<()> {
         let remap = sorted_remap(remap)?;
         if remap.is_empty() {
             return Ok(());
         }
         let remap = &remap;
-        self.tiles
-            .par_iter_mut()
-            .for_each(|tile| tile.rename_instances(|id| remap_id(remap, id)));
+        self.tiles.par_iter_mut().for_each(|tile| {
+            // read first: a tile whose ids all stay is neither written nor copied
+            let changes = tile
+                .instances()
+                .iter()
+                .any(|&(_, id)| remap_id(remap, id) != id);
+            if changes {
+                Arc::make_mut(tile).rename_instances(|id| remap_id(remap, id));
+            }
+        });
         Ok(())
     }
 
@@ -823,7 +879,8 @@ impl PanopticGrid {
             let (ix, iy) = (raw.ix[i], raw.iy[i]);
             let ti = grid.tile_index_or_insert(ix.div_euclid(t), iy.div_euclid(t));
             let local = (iy.rem_euclid(t) * t + ix.rem_euclid(t)) as usize;
-            let tile = &mut grid.tiles[ti];
+            // the grid is new, so no tile is shared and this never copies
+            let tile = Arc::make_mut(&mut grid.tiles[ti]);
             let (slot, new) = tile.slot_or_insert(layout, local);
             if !new {
                 return Err(CoreError::invalid(
@@ -831,6 +888,7 @@ impl PanopticGrid {
                     format!("cell ({ix}, {iy}) appears twice"),
                 ));
             }
+            grid.num_cells += 1;
             let rec = tile.record_mut(layout, slot);
             for c in 0..k {
                 layout.add_evidence(rec, c, raw.evidence[i * k + c]);
@@ -842,6 +900,26 @@ impl PanopticGrid {
         }
         Ok(grid)
     }
+}
+
+/// A run of a tile's points: (first point, number of points).
+type PointRun = (u32, u32);
+
+/// Mutable references to `items[i]` for the strictly increasing indices `indices` (all in
+/// range), in `O(indices.len())`: the slice iterator skips ahead in constant time.
+fn disjoint_mut<'a, T>(items: &'a mut [T], indices: &[usize]) -> Vec<&'a mut T> {
+    let mut out = Vec::with_capacity(indices.len());
+    let mut rest = items.iter_mut();
+    let mut next = 0usize;
+    for &i in indices {
+        // strictly increasing, so i >= next; an index out of range ends the list
+        let Some(item) = i.checked_sub(next).and_then(|skip| rest.nth(skip)) else {
+            break;
+        };
+        out.push(item);
+        next = i + 1;
+    }
+    out
 }
 
 /// `remap` sorted by old id, checked: every old id once, all ids > 0.

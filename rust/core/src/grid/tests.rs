@@ -679,3 +679,131 @@ proptest! {
         }
     }
 }
+
+/// The running cell count equals the sum over the tiles.
+fn assert_count(g: &PanopticGrid) {
+    assert_eq!(g.num_cells(), g.num_cells_summed());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Copy-on-write: after a clone, integrating, merging or renaming in either grid leaves
+    /// the other bit for bit as it was, and the running cell counts stay exact.
+    #[test]
+    fn clones_stay_independent(frames in arb_frames(), more in arb_frames(), split in 0usize..7) {
+        let split = split.min(frames.len());
+        let mut g = PanopticGrid::new(params(3));
+        for f in &frames[..split] {
+            g.integrate(&f.input()).unwrap();
+        }
+        let snapshot = g.raw();
+        let mut c = g.clone();
+        prop_assert_eq!(c.tiles_shared_with(&g), g.num_tiles());
+        assert_count(&c);
+        // integrate into the original: the clone keeps its cells
+        for f in &frames[split..] {
+            g.integrate(&f.input()).unwrap();
+        }
+        assert_count(&g);
+        prop_assert_eq!(c.raw(), snapshot.clone());
+        assert_count(&c);
+        // integrate into the clone: the original keeps its cells
+        let g_before = g.raw();
+        for f in &more {
+            c.integrate(&f.input()).unwrap();
+        }
+        assert_count(&c);
+        prop_assert_eq!(g.raw(), g_before.clone());
+        // merge into a clone of g: g and the merged-in grid keep their cells
+        let mut m = g.clone();
+        let c_before = c.raw();
+        m.merge_from(&c, &[(1, 7), (2, 1)]).unwrap();
+        assert_count(&m);
+        prop_assert_eq!(g.raw(), g_before.clone());
+        prop_assert_eq!(c.raw(), c_before);
+        // the merge equals the merge into a deep (rebuilt) copy
+        let mut deep = PanopticGrid::from_raw(params(3), &g_before).unwrap();
+        assert_count(&deep);
+        deep.merge_from(&c, &[(1, 7), (2, 1)]).unwrap();
+        prop_assert_eq!(m.raw(), deep.raw());
+        prop_assert_eq!(m.num_cells(), deep.num_cells());
+        // merging a grid into its own clone
+        let mut twice = g.clone();
+        twice.merge_from(&g, &[]).unwrap();
+        assert_count(&twice);
+        prop_assert_eq!(g.raw(), g_before.clone());
+        // rename in a clone: the original keeps its ids
+        let mut r = g.clone();
+        r.remap_instances(&[(1, 3), (3, 9)]).unwrap();
+        assert_count(&r);
+        prop_assert_eq!(g.raw(), g_before.clone());
+        let renamed: Vec<i32> = g_before
+            .instances
+            .iter()
+            .map(|&id| match id { 1 => 3, 3 => 9, id => id })
+            .collect();
+        prop_assert_eq!(r.raw().instances, renamed);
+    }
+}
+
+/// A grid of `tiles` tiles in a row (2 m each at 0.5 m and 4 cells), one point per tile, the
+/// point in tile `i` with landmark id `ids[i]`.
+fn row_of_tiles(ids: &[i32]) -> PanopticGrid {
+    let mut g = PanopticGrid::new(params(2));
+    for (i, &id) in ids.iter().enumerate() {
+        let mut f = one_point_frame([2.0 * i as f32 + 0.1, 0.1, 0.0], &[2.0, 1.0], i as f64);
+        f.instances = vec![id];
+        g.integrate(&f.input()).unwrap();
+    }
+    assert_eq!(g.num_tiles(), ids.len());
+    g
+}
+
+#[test]
+fn remap_copies_only_the_tiles_it_renames() {
+    let g = row_of_tiles(&[0, 4, 0, 5, 0, 0]);
+    let mut c = g.clone();
+    // ids not present, or renamed to themselves: nothing is copied
+    c.remap_instances(&[(9, 1), (4, 4)]).unwrap();
+    assert_eq!(c.tiles_shared_with(&g), 6);
+    // one renamed id: only its tile is copied
+    c.remap_instances(&[(5, 2)]).unwrap();
+    assert_eq!(c.tiles_shared_with(&g), 5);
+    assert_eq!(c.raw().instances, vec![0, 4, 0, 2, 0, 0]);
+    assert_eq!(g.raw().instances, vec![0, 4, 0, 5, 0, 0]);
+    c.remap_instances(&[(4, 1), (2, 3)]).unwrap();
+    assert_eq!(c.tiles_shared_with(&g), 4);
+    assert_eq!(c.raw().instances, vec![0, 1, 0, 3, 0, 0]);
+    assert_count(&c);
+}
+
+#[test]
+fn integrate_and_merge_copy_only_the_tiles_they_touch() {
+    let g = row_of_tiles(&[0, 0, 0, 0]);
+    let before = g.raw();
+    let mut c = g.clone();
+    assert_eq!(c.memory_bytes(), g.memory_bytes());
+    // a point in tile 2 and one in a new tile
+    let mut f = one_point_frame([4.6, 0.1, 0.0], &[1.0, 3.0], 9.0);
+    f.points.extend_from_slice(&[-1.9, 0.1, 0.0]);
+    f.alpha.extend_from_slice(&[3.0, 1.0]);
+    f.log_odds = log_odds_of(&[1.0, 3.0]);
+    f.log_odds.extend(log_odds_of(&[3.0, 1.0]));
+    f.instances = vec![0, 0];
+    c.integrate(&f.input()).unwrap();
+    assert_eq!(c.tiles_shared_with(&g), 3);
+    assert_eq!((c.num_tiles(), c.num_cells()), (5, 6));
+    assert_count(&c);
+    assert_eq!(g.raw(), before);
+    // the same frame again: tile 2 is the clone's own now, nothing more is copied
+    c.integrate(&f.input()).unwrap();
+    assert_eq!(c.tiles_shared_with(&g), 3);
+    // merging a one-tile grid into another clone copies that tile only
+    let mut m = g.clone();
+    m.merge_from(&row_of_tiles(&[0]), &[]).unwrap();
+    assert_eq!(m.tiles_shared_with(&g), 3);
+    assert_eq!(m.num_cells(), 4);
+    assert_count(&m);
+    assert_eq!(g.raw(), before);
+}
