@@ -157,7 +157,11 @@ class MapBuilder:
 
     @property
     def map(self) -> PanopticMap:
-        """The map so far: a snapshot that later :meth:`integrate` calls do not change."""
+        """The map so far: a snapshot that later :meth:`integrate` calls do not change.
+
+        Taking it copies nothing; the snapshot and the builder share the grid's tiles
+        (copy-on-write), so a snapshot costs memory only for the tiles that later frames
+        change."""
         with self._lock:
             self._shared = True
             return PanopticMap(
@@ -171,7 +175,9 @@ class MapBuilder:
         """The map of the drive as ``uplam map`` and ``uplam demo`` write it: :attr:`map` with
         its landmarks consolidated (:meth:`PanopticMap.consolidate_landmarks`) when
         ``config.landmarks.consolidate`` (the default). :attr:`map` keeps the tracker's ids,
-        which :meth:`integrate` continues from."""
+        which :meth:`integrate` continues from. The two share the tiles whose landmark ids
+        consolidation leaves as they are (copy-on-write), so keeping the builder alive beside
+        the final map costs little more memory than the map itself."""
         snapshot = self.map
         return snapshot.consolidate_landmarks() if self.config.landmarks.consolidate else snapshot
 

@@ -189,7 +189,10 @@ class PanopticMap:
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes the grid owns (tiles, records, hash map, timestamp table)."""
+        """Bytes the grid holds (tiles, records, hash map, timestamp table). A tile shared with
+        another map (copy-on-write, e.g. after :meth:`copy`, :meth:`consolidate_landmarks` or a
+        :attr:`MapBuilder.map <uplam.mapping.MapBuilder.map>` snapshot) counts in full in every
+        map that holds it: this is what the map would cost alone."""
         return int(self._grid.memory_bytes)
 
     @property
@@ -292,8 +295,10 @@ class PanopticMap:
 
     # combining ------------------------------------------------------------------------------
     def copy(self) -> PanopticMap:
-        """An independent map with the same cells and landmarks (the grid is copied; the
-        landmark arrays are read-only and shared). Maps have no ``==``: compare
+        """An independent map with the same cells and landmarks (the grid's tiles are
+        copy-on-write: the copy shares them until either grid changes one, so it costs
+        O(tiles) time and no cell memory; the landmark arrays are read-only and shared). Maps
+        have no ``==``: compare
         ``a.raw_cells().equals(b.raw_cells())`` and the landmark tables."""
         return PanopticMap(
             self._grid.copy(),
@@ -342,7 +347,8 @@ class PanopticMap:
         :attr:`track_radius_m`) become one, as :meth:`merge` re-associates two maps'
         landmarks (:func:`uplam.mapping.landmarks.consolidate_landmarks`); ids are renumbered
         1, 2, 3, ... in order of first appearance and renamed in the instance layer. Cells
-        are otherwise unchanged.
+        are otherwise unchanged. The new map shares this map's tiles (copy-on-write) but for
+        those whose landmark ids change, so it costs memory in proportion to those tiles.
         """
         radius = self._radius(radius_m)
         landmarks, remap_from, remap_to = consolidate_landmarks(self._landmarks, radius)
