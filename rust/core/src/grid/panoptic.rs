@@ -919,6 +919,8 @@ fn disjoint_mut<'a, T>(items: &'a mut [T], indices: &[usize]) -> Vec<&'a mut T> 
         out.push(item);
         next = i + 1;
     }
+    // the callers pass distinct tiles, sorted: every index found
+    debug_assert_eq!(out.len(), indices.len());
     out
 }
 
