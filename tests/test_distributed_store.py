@@ -416,9 +416,77 @@ def _store_files(path):
     return {p.relative_to(path).as_posix(): p.read_bytes() for p in path.rglob("*") if p.is_file()}
 
 
-def test_a_block_written_in_passes_is_the_store_written_at_once(tmp_path, monkeypatch):
-    """Passes of one tile give the same store, file for file and byte for byte, as one pass
-    per block; each write covers at most one pass."""
+def _through_zarr(monkeypatch):
+    """Make write_block write every chunk through zarr (as for a store it cannot encode)."""
+    import uplam.distributed.store as store_mod
+
+    monkeypatch.setattr(store_mod, "_chunk_writer", lambda group, arr: None)
+
+
+def _zarr_dense_copy(path, dest):
+    """``dest``: the store at ``path`` with its cell arrays rewritten by zarr, each in one
+    dense write over the whole array (zarr decides which chunks are written)."""
+    shutil.copytree(path, dest)
+    group = zarr.open_group(str(dest), mode="r+")
+    for name in CELL_ARRAYS:
+        values = np.asarray(group[name][...])
+        shutil.rmtree(dest / name / "c", ignore_errors=True)
+        group[name][...] = values
+    return dest
+
+
+def _sparse_map(rng, tile_size: int):
+    """A map of random cells of which only a few per tile survive, many tiles none."""
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+    from uplam.mapping.panoptic_map import RAW_FIELDS, RawCells
+
+    raw = _random_raw(rng)
+    keep = rng.random(len(raw)) < 0.03
+    sparse = RawCells(**{n: getattr(raw, n)[keep] for n in RAW_FIELDS})
+    spread = RawCells(**{**sparse.__dict__, "ix": sparse.ix * 3, "iy": sparse.iy * 3})
+    return PanopticMap.from_raw_cells(
+        spread, PAPER_TAXONOMY, 0.1, tile_size, sign_landmarks([1, 2, 3])
+    )
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_blocks_write_the_bytes_zarr_writes(tmp_path, monkeypatch, sparse):
+    """write_block encodes and writes the observed tiles' chunks itself: the store is, file
+    for file and byte for byte, the one zarr writes (one tile at a time, or the whole arrays
+    at once), for dense and sparse blocks (tiles of one cell, tiles and passes without
+    cells, chunks of observed tiles whose values are all 0)."""
+    from uplam.classes import PAPER_TAXONOMY
+    from uplam.mapping import PanopticMap
+
+    rng = np.random.default_rng(21 if sparse else 11)
+    if sparse:
+        pm = _sparse_map(rng, 8)
+    else:
+        pm = PanopticMap.from_raw_cells(
+            _random_raw(rng), PAPER_TAXONOMY, 0.1, 8, sign_landmarks([1, 2, 3])
+        )
+    direct = write_map(pm, tmp_path / "direct.zarr", block_tiles=4).path
+    files = _store_files(direct)
+    assert not any(".partial" in f for f in files)
+    # only observed tiles have chunks, and every observed tile a counts chunk
+    st = TileStore(direct)
+    counts = {f for f in files if f.startswith("counts/c/")}
+    assert len(counts) == st.num_tiles
+    assert files == _store_files(_zarr_dense_copy(direct, tmp_path / "dense.zarr"))
+    _through_zarr(monkeypatch)
+    extents = _spy_writes(monkeypatch)
+    tiles = write_map(pm, tmp_path / "tiles.zarr", block_tiles=4).path
+    cell_writes = [e for e in extents if 0 not in e]
+    assert len(cell_writes) == st.num_tiles * len(CELL_ARRAYS) and set(cell_writes) == {(8, 8)}
+    assert files == _store_files(tiles)
+    assert st.raw_cells().equals(pm.raw_cells())
+
+
+def test_a_block_is_stacked_in_passes_and_read_in_groups(tmp_path, monkeypatch):
+    """The observed tiles of a block are stacked at most tiles_per_pass^2 at a time (one tile
+    of 8 x 8 cells here): the same store, file for file and byte for byte, as one stack per
+    block; reads decode one tile (and one array) at a time too, and give the map's cells."""
     import uplam.distributed.store as store_mod
     from uplam.classes import PAPER_TAXONOMY
     from uplam.mapping import PanopticMap
@@ -430,12 +498,19 @@ def test_a_block_written_in_passes_is_the_store_written_at_once(tmp_path, monkey
     monkeypatch.setattr(store_mod, "PASS_EDGE_CELLS", 1 << 20)
     whole = write_map(pm, tmp_path / "whole.zarr", block_tiles=4).path
     monkeypatch.setattr(store_mod, "PASS_EDGE_CELLS", 8)  # one tile of 8 x 8 cells
-    extents = _spy_writes(monkeypatch)
+    stacked: list[int] = []
+    original_zeros = np.zeros
+
+    def spy_zeros(shape, *args, **kwargs):
+        if isinstance(shape, tuple) and len(shape) >= 3 and shape[1:3] == (8, 8):
+            stacked.append(shape[0])
+        return original_zeros(shape, *args, **kwargs)
+
+    monkeypatch.setattr(store_mod.np, "zeros", spy_zeros)
     passes = write_map(pm, tmp_path / "passes.zarr", block_tiles=4).path
-    cell_writes = [e for e in extents if 0 not in e]
-    assert cell_writes and max(max(e) for e in cell_writes) == 8
+    monkeypatch.setattr(store_mod.np, "zeros", original_zeros)
+    assert stacked and set(stacked) == {1}
     assert _store_files(whole) == _store_files(passes)
-    # reads decode one tile (and one array) at a time too, and give the map's cells
     groups: list[int] = []
     original = TileStore._read_group
 
@@ -452,7 +527,9 @@ def test_a_block_written_in_passes_is_the_store_written_at_once(tmp_path, monkey
 
 def test_a_store_of_large_tiles_is_written_one_tile_at_a_time(tmp_path, monkeypatch):
     """T = 512 (the largest tiles take 8 x 8 of them per default block, 4096 cells a side):
-    every write and every decoded group is one tile, and the store reads back exactly."""
+    every tile is stacked and written alone, through zarr too, and the store reads back
+    exactly."""
+    import uplam.distributed.store as store_mod
     from uplam.classes import PAPER_TAXONOMY
     from uplam.mapping import PanopticMap
 
@@ -461,11 +538,15 @@ def test_a_store_of_large_tiles_is_written_one_tile_at_a_time(tmp_path, monkeypa
     spread = type(raw)(**{**raw.__dict__, "ix": raw.ix * 15, "iy": raw.iy * 15})
     pm = PanopticMap.from_raw_cells(spread, PAPER_TAXONOMY, 0.1, 512, sign_landmarks([1, 2, 3]))
     assert pm.num_tiles >= 4
-    extents = _spy_writes(monkeypatch)
+    assert store_mod.tiles_per_pass(512) == 1
     st = write_map(pm, tmp_path / "large.zarr")  # block_tiles = 8
-    cell_writes = [e for e in extents if 0 not in e]
-    assert cell_writes and max(max(e) for e in cell_writes) <= 512
     assert st.raw_cells().equals(pm.raw_cells())
+    _through_zarr(monkeypatch)
+    extents = _spy_writes(monkeypatch)
+    through = write_map(pm, tmp_path / "zarr.zarr")
+    cell_writes = [e for e in extents if 0 not in e]
+    assert cell_writes and set(cell_writes) == {(512, 512)}
+    assert _store_files(st.path) == _store_files(through.path)
 
 
 def test_the_tile_cache_is_bounded_by_bytes(tmp_path):

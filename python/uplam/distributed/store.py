@@ -17,12 +17,13 @@ and read window by window; a window reads only the chunks of the tiles it touche
 - the group attribute ``uplam``: format, version, grid, taxonomy, quantization, origin and
   shape in tiles, totals, the observed bounds and ``complete``.
 
-Writes: every chunk is written atomically (Zarr's local store writes a temporary file and
-renames it); the index, the landmarks and finally ``complete: true`` are written after every
-block, so a store whose build did not finish is refused on open rather than read half-empty.
+Writes: every chunk is written atomically (a temporary file renamed over it, as Zarr's local
+store writes; :func:`write_block` encodes and writes the observed tiles' chunks itself, the
+bytes Zarr writes); the index, the landmarks and finally ``complete: true`` are written after
+every block, so a store whose build did not finish is refused on open rather than read half-empty.
 
-Memory: a block task writes, and a read decodes, at most ``PASS_EDGE_CELLS`` (512) cells a
-side (one tile where tiles are larger) of one cell array at a time, so the dense buffers
+Memory: a block task stacks, and a read decodes, at most ``PASS_EDGE_CELLS`` ^ 2 (512 x 512)
+cells (one tile where tiles are larger) of one cell array at a time, so the dense buffers
 follow that bound and the observed cells, not ``block_tiles`` x the tile size; the
 :class:`TileStore` cache of class layers is bounded in bytes (``cache_mib``).
 """
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import uuid
 import zlib
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -73,8 +75,8 @@ STORE_FORMAT = "uplam-tile-store"
 STORE_FORMAT_VERSION = 2
 ATTRIBUTE = "uplam"
 INDEX_CHUNK_ROWS = 1 << 16
-# Cells a side of the dense rectangle that a block task writes, or a read decodes, at a time
-# (one tile where tiles are larger; see tiles_per_pass): bounds the dense working memory by
+# Cells a side of the tiles that a block task stacks, or a read decodes, at a time (one tile
+# where tiles are larger; see tiles_per_pass): bounds the dense working memory by
 # cells, not by tiles (at most 512^2 cells, 8 MiB for the evidence array with K = 4).
 PASS_EDGE_CELLS = 512
 # TileStore's tile cache of class layers: 1024 tiles of 64 x 64 cells at 5 bytes per cell
@@ -259,15 +261,66 @@ def tiles_per_pass(tile_size: int, edge_cells: int | None = None) -> int:
     return max(1, edge // int(tile_size))
 
 
+def _chunk_writer(group: Any, arr: Any) -> tuple[Path, Any] | None:
+    """Where and how to write ``arr``'s chunk files without zarr's write path: the folder
+    (see :func:`_chunk_dir`) and the Blosc compressor zarr's codec would use (the same
+    settings, typesize included), or None (zarr writes them).
+
+    zarr spends about 0.3 ms per chunk of a selection on its own (its empty-chunk test and a
+    thread hop per chunk, written or not) and 2 ms per call; encoding and writing a tile's
+    chunk takes 0.1 to 0.3 ms.
+    """
+    folder = _chunk_dir(group, arr)
+    if folder is None:
+        return None
+    import numcodecs
+    from numcodecs import Blosc
+    from packaging.version import Version
+
+    codec = arr.metadata.codecs[1]
+    shuffle = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}.get(str(codec.shuffle.value))
+    if shuffle is None:
+        return None
+    # as zarr's BloscCodec._blosc_codec (zarr 3.1), which encodes the chunk's bytes as uint8
+    config: dict[str, Any] = {
+        "cname": str(codec.cname.value),
+        "clevel": int(codec.clevel),
+        "shuffle": shuffle,
+        "blocksize": int(codec.blocksize),
+    }
+    if Version(numcodecs.__version__) >= Version("0.16.0"):
+        config["typesize"] = int(codec.typesize)
+    return folder, Blosc(**config)
+
+
+def _write_chunk(path: Path, data: bytes) -> None:
+    """Write one chunk file atomically, as zarr's local store does (a temporary file in the
+    same folder, then renamed over the chunk)."""
+    tmp = path.with_suffix(f".{uuid.uuid4().hex}.partial")
+    try:
+        with tmp.open("wb") as f:
+            f.write(data)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_block(target: StoreTarget, block: CellBlock) -> BlockStats:
     """Write the tiles of one merged block (whole chunks; chunks of tiles without cells are
     not written) and return their index entries and checksums.
 
-    The block is written in passes of at most :func:`tiles_per_pass` x ``tiles_per_pass``
-    tiles (one rectangle of at most ``PASS_EDGE_CELLS`` cells a side, or one tile where tiles
-    are larger), one cell array at a time, and only passes that hold cells are written: the
-    dense buffer is at most one array over one pass, whatever ``block_tiles`` and the tile
-    size (a whole default block of 8 x 8 tiles of 64 cells is one pass, as before)."""
+    Only the tiles that hold cells are touched: the cost follows the observed tiles, not the
+    block's area. They are stacked at most :func:`tiles_per_pass` ^ 2 tiles (at most
+    ``PASS_EDGE_CELLS`` ^ 2 cells, or one tile where tiles are larger) and one cell array at
+    a time, so the dense buffer is at most one array over that many tiles, whatever
+    ``block_tiles`` and the tile size. A tile's chunk whose values are all 0 (e.g.
+    ``instances`` away from landmarks) is not written, as zarr's ``write_empty_chunks=False``
+    does. On a local store (every store :func:`create_store` makes) the chunks are encoded
+    with the array's own Blosc settings and written here, each atomically as zarr writes
+    them, the same bytes: zarr's write path cost about 0.33 ms per chunk of a selection,
+    written or not, so a block of 8 x 8 tiles holding one cell took 100 ms (5 ms now);
+    elsewhere zarr writes each tile."""
     zarr = _zarr()
     grid = target.grid
     t, k = grid.tile_size, grid.num_classes
@@ -284,43 +337,51 @@ def write_block(target: StoreTarget, block: CellBlock) -> BlockStats:
         )
     group = zarr.open_group(target.path, mode="r+")
     arrays = {name: group[name] for name in CELL_ARRAYS}
-    span = tiles_per_pass(t) * t  # cells per pass edge
-    pass_x, pass_y = (cols - c0) // span, (rows - r0) // span
-    key = pass_y * (-(-(c1 - c0) // span)) + pass_x
-    order = np.argsort(key, kind="stable")  # (iy, ix) order within a pass is kept
+    writers = {name: _chunk_writer(group, arr) for name, arr in arrays.items()}
+    # tiles by (row, column) of the arrays: sorted by (ty, tx), as the index
+    ntx = target.shape_tiles[0]
+    key = (rows // t) * ntx + cols // t
+    order = np.argsort(key, kind="stable")  # (iy, ix) order within a tile is kept
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     ends = np.r_[starts[1:], key.size]
-    found_tiles, found_counts, found_sums = [], [], []
-    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
-        picked = order[s:e]
-        py0 = r0 + int(pass_y[picked[0]]) * span
-        px0 = c0 + int(pass_x[picked[0]]) * span
-        py1, px1 = min(py0 + span, r1), min(px0 + span, c1)
-        rr, cc = rows[picked] - py0, cols[picked] - px0
-        per_row = (px1 - px0) // t
-        lt = (rr // t) * per_row + cc // t
-        keys = np.unique(lt)
-        local = np.stack([keys % per_row, keys // per_row], axis=1)
-        found_counts.append(np.bincount(lt, minlength=int(keys.max()) + 1)[keys])
-        sums = np.zeros((keys.size, len(CELL_ARRAYS)), np.uint32)
+    tile_rc = np.stack([key[starts] % ntx, key[starts] // ntx], axis=1)  # (column, row)
+    counts = (ends - starts).astype(np.int64)
+    sums = np.zeros((starts.size, len(CELL_ARRAYS)), np.uint32)
+    rr, cc = rows[order] % t, cols[order] % t
+    tile_of = np.repeat(np.arange(starts.size), counts)  # per sorted cell
+    per_group = tiles_per_pass(t) ** 2  # observed tiles stacked at a time
+    made: set[Path] = set()
+    for g0 in range(0, starts.size, per_group):
+        g1 = min(g0 + per_group, starts.size)
+        cells = slice(int(starts[g0]), int(ends[g1 - 1]))
+        picked = order[cells]
         for j, (name, (dtype, per_class)) in enumerate(CELL_ARRAYS.items()):
-            shape = (py1 - py0, px1 - px0) + ((k,) if per_class else ())
-            dense = np.zeros(shape, dtype=np.dtype(dtype))
-            dense[rr, cc] = getattr(raw, name)[picked]
-            arrays[name][py0:py1, px0:px1] = dense
-            for i, (lx, ly) in enumerate(local):
-                sums[i, j] = tile_checksum(dense[ly * t : (ly + 1) * t, lx * t : (lx + 1) * t])
+            shape = (t, t) + ((k,) if per_class else ())
+            dense = np.zeros((g1 - g0, *shape), dtype=np.dtype(dtype))
+            dense[tile_of[cells] - g0, rr[cells], cc[cells]] = getattr(raw, name)[picked]
+            filled = np.asarray(dense.reshape(g1 - g0, -1).view(np.uint8).any(axis=1))
+            extra = (0,) * (len(shape) - 2)  # the class axis is one chunk
+            arr, writer = arrays[name], writers[name]
+            for i in range(g1 - g0):
+                tc, tr = int(tile_rc[g0 + i, 0]), int(tile_rc[g0 + i, 1])
+                sums[g0 + i, j] = tile_checksum(dense[i])
+                if writer is None:
+                    arr[tr * t : (tr + 1) * t, tc * t : (tc + 1) * t] = dense[i]
+                    continue
+                folder, codec = writer
+                path = folder / arr.metadata.encode_chunk_key((tr, tc, *extra))
+                if not filled[i]:  # all bits 0: an empty chunk to zarr, not written
+                    path.unlink(missing_ok=True)
+                    continue
+                if path.parent not in made:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    made.add(path.parent)
+                _write_chunk(path, codec.encode(dense[i].view(np.uint8).reshape(-1)))
             del dense
-        found_sums.append(sums)
-        found_tiles.append(local + np.array([px0 // t, py0 // t]) + np.asarray(target.origin_tile))
-    tiles = np.concatenate(found_tiles).astype(np.int64)
-    by_tile = np.lexsort((tiles[:, 0], tiles[:, 1]))  # sorted by (ty, tx), as the index
-    counts = np.concatenate(found_counts).astype(np.int64)[by_tile]
+    tiles = (tile_rc + np.asarray(target.origin_tile)).astype(np.int64)
     bounds = (int(raw.ix.min()), int(raw.iy.min()), int(raw.ix.max()), int(raw.iy.max()))
-    return BlockStats(
-        block.block, tiles[by_tile], counts, np.concatenate(found_sums)[by_tile], bounds
-    )
+    return BlockStats(block.block, tiles, counts, sums, bounds)
 
 
 def _write_table(group: Any, name: str, values: np.ndarray) -> None:
