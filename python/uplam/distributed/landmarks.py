@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uplam.mapping.landmarks import LandmarkData, greedy_match
+from uplam.mapping.landmarks import _FAR_CELL, LandmarkData, greedy_match
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,19 +97,75 @@ class LandmarkRemap:
         return out
 
 
+# Below this many accumulated landmarks (or 8 per landmark of the table) a table is matched by
+# scanning every accumulated center, about 30 ns per row, rather than through the hash (a
+# fixed 0.1 ms or so per table plus its rows): the scan's cost stays bounded per table.
+_SCAN_ROWS = 4096
+_SCAN_PER_ROW = 8
+
+
 class _Accumulator:
-    """Landmarks in rows of first appearance, with their sums and ids (by default row + 1)."""
+    """Landmarks in rows of first appearance, with their sums and ids (by default row + 1).
+
+    The arrays grow by doubling their capacity, the centers are kept (recomputed only for the
+    rows a table adds to) and, once :meth:`match` has more than ``_SCAN_ROWS`` rows to search
+    (and 8 per row of the table), a hash of the centers by class and x, y cells of
+    2 x ``radius_m``, kept up to date as centers move, finds the landmarks near a table:
+    folding the tables costs time linear in their total size, not in it times the number of
+    tables (the same tables, ids and renamings as scanning every row).
+    """
 
     def __init__(self) -> None:
-        self.ids = np.zeros(0, np.int64)
+        self._n = 0
+        self._ids = np.zeros(0, np.int64)
         self._used: set[int] = set()  # self.ids as a set, kept as rows are added
-        self.classes = np.zeros(0, np.int64)
-        self.sums = np.zeros((0, 3))
-        self.points = np.zeros(0, np.int64)
-        self.observations = np.zeros(0, np.int64)
+        self._top = 0  # max(self.ids), 0 when empty
+        self._classes = np.zeros(0, np.int64)
+        self._sums = np.zeros((0, 3))
+        self._points = np.zeros(0, np.int64)
+        self._observations = np.zeros(0, np.int64)
+        self._centers = np.zeros((0, 3))
+        self._index: _CenterIndex | None = None
 
     def __len__(self) -> int:
-        return int(self.classes.size)
+        return self._n
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self._ids[: self._n]
+
+    @property
+    def classes(self) -> np.ndarray:
+        return self._classes[: self._n]
+
+    @property
+    def sums(self) -> np.ndarray:
+        return self._sums[: self._n]
+
+    @property
+    def points(self) -> np.ndarray:
+        return self._points[: self._n]
+
+    @property
+    def observations(self) -> np.ndarray:
+        return self._observations[: self._n]
+
+    def _reserve(self, rows: int) -> None:
+        """Capacity for ``rows`` rows, at least doubled when it grows (amortized O(1))."""
+        cap = self._ids.shape[0]
+        if rows <= cap:
+            return
+        cap = max(rows, 2 * cap, 16)
+        n = self._n
+
+        def grown(a: np.ndarray) -> np.ndarray:
+            out = np.zeros((cap, *a.shape[1:]), a.dtype)
+            out[:n] = a[:n]
+            return out
+
+        self._ids, self._classes = grown(self._ids), grown(self._classes)
+        self._sums, self._points = grown(self._sums), grown(self._points)
+        self._observations, self._centers = grown(self._observations), grown(self._centers)
 
     def add(
         self, table: LandmarkData, target: np.ndarray, new_ids: np.ndarray | None = None
@@ -118,19 +174,24 @@ class _Accumulator:
         with ids ``new_ids`` or row + 1); returns the rows every table row went to."""
         target = np.asarray(target, np.int64).copy()
         new = np.flatnonzero(target < 0)
-        target[new] = len(self) + np.arange(new.size)
-        grow = new.size
+        n = self._n
+        target[new] = n + np.arange(new.size)
         ids = target[new] + 1 if new_ids is None else np.asarray(new_ids, np.int64)
-        self.ids = np.concatenate([self.ids, ids])
+        self._reserve(n + new.size)
+        self._n = n + new.size
+        self._ids[n : self._n] = ids
         self._used.update(ids.tolist())
-        self.classes = np.concatenate([self.classes, table.class_ids[new].astype(np.int64)])
-        self.sums = np.concatenate([self.sums, np.zeros((grow, 3))])
-        self.points = np.concatenate([self.points, np.zeros(grow, np.int64)])
-        self.observations = np.concatenate([self.observations, np.zeros(grow, np.int64)])
+        if ids.size:
+            self._top = max(self._top, int(ids.max()))
+        self._classes[n : self._n] = table.class_ids[new].astype(np.int64)
         # plain fancy-index adds are exact here: the targets of one table are distinct
-        self.sums[target] += table.point_sums
-        self.points[target] += table.num_points
-        self.observations[target] += table.observations
+        self._sums[target] += table.point_sums
+        self._points[target] += table.num_points
+        self._observations[target] += table.observations
+        # the centers of these rows only (the same divisions as over every row)
+        self._centers[target] = self._sums[target] / self._points[target][:, None]
+        if self._index is not None:
+            self._index.update(target, self._classes[target], self._centers[target])
         return target
 
     def match(self, table: LandmarkData, radius_m: float) -> np.ndarray:
@@ -138,14 +199,26 @@ class _Accumulator:
         target = np.full(len(table), -1, np.int64)
         if not len(table) or not len(self):
             return target
-        centers = self.sums / self.points[:, None]
-        lo = table.centers.min(axis=0) - radius_m
-        hi = table.centers.max(axis=0) + radius_m
-        # only accumulated landmarks within the table's box can match (fewer rows to hash)
-        near = np.flatnonzero(np.all((centers >= lo) & (centers <= hi), axis=1))
+        table_centers = table.centers
+        near = None
+        if self._n > max(_SCAN_ROWS, _SCAN_PER_ROW * len(table)):
+            # scanning every row would cost more than the table's size: the hash
+            if self._index is None or self._index.radius_m != float(radius_m):
+                rows = np.arange(self._n)
+                self._index = _CenterIndex(float(radius_m), self._centers[0, :2])
+                self._index.update(rows, self._classes[rows], self._centers[rows])
+            near = self._index.near(table_centers, table.class_ids)
+        if near is None:  # few rows, or a table center too far out to hash: every row
+            near = np.arange(self._n)
+        centers = self._centers[near]
+        lo = table_centers.min(axis=0) - radius_m
+        hi = table_centers.max(axis=0) + radius_m
+        # only accumulated landmarks within the table's box can match (as before the hash:
+        # the same rows, in the same order, reach greedy_match)
+        near = near[np.all((centers >= lo) & (centers <= hi), axis=1)]
         if near.size:
             pairs = greedy_match(
-                table.centers, table.class_ids, centers[near], self.classes[near], radius_m
+                table_centers, table.class_ids, self._centers[near], self.classes[near], radius_m
             )
             for i, j in pairs:
                 target[i] = near[j]
@@ -155,7 +228,7 @@ class _Accumulator:
         """Ids of ``table``'s unmatched rows (``target`` -1) by :func:`merge_landmarks`'s rule:
         a landmark keeps its id when no landmark here uses it, else gets the next id above
         every id of both tables."""
-        top = max(int(self.ids.max()) if self.ids.size else 0, int(table.ids.max(initial=0)))
+        top = max(self._top, int(table.ids.max(initial=0)))
         next_id = top + 1
         taken: set[int] = set()  # ids given in this call (self._used grows only in add)
         out = []
@@ -176,6 +249,72 @@ class _Accumulator:
             num_points=self.points[order],
             observations=self.observations[order],
         )
+
+
+class _CenterIndex:
+    """Rows of landmark centers hashed by (class, x cell, y cell), cells of 2 x ``radius_m``
+    from a fixed ``origin``: a center within ``radius_m`` of a point lies in the point's cell
+    or one of its eight neighbours however the division rounds (as in greedy_match's hash).
+    Centers too far from the origin to hash are kept aside and always returned."""
+
+    def __init__(self, radius_m: float, origin: np.ndarray) -> None:
+        self.radius_m = radius_m
+        self._origin = np.array(origin, np.float64)
+        self._cells: dict[tuple[int, int, int], set[int]] = {}
+        self._key_of: dict[int, tuple[int, int, int] | None] = {}  # row -> its key (None: far)
+        self._far: set[int] = set()
+
+    def _keys(self, centers: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) int64 keys (class, cx, cy) and the (n,) mask of centers hashed."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            scaled = (centers[:, :2] - self._origin) / (2.0 * self.radius_m)
+            hashed = np.all(np.abs(scaled) < _FAR_CELL, axis=1)
+        keys = np.zeros((centers.shape[0], 3), np.int64)
+        keys[:, 0] = classes
+        keys[hashed, 1:] = np.floor(scaled[hashed]).astype(np.int64)
+        return keys, hashed
+
+    def update(self, rows: np.ndarray, classes: np.ndarray, centers: np.ndarray) -> None:
+        """(Re)place ``rows`` at their (new) centers."""
+        keys, hashed = self._keys(centers, classes)
+        for row, key, ok in zip(rows.tolist(), keys.tolist(), hashed.tolist(), strict=True):
+            new = (key[0], key[1], key[2]) if ok else None
+            if row in self._key_of:
+                old = self._key_of[row]
+                if old == new:
+                    continue
+                if old is None:
+                    self._far.discard(row)
+                else:
+                    cell = self._cells[old]
+                    cell.discard(row)
+                    if not cell:
+                        del self._cells[old]
+            self._key_of[row] = new
+            if new is None:
+                self._far.add(row)
+            else:
+                self._cells.setdefault(new, set()).add(row)
+
+    def near(self, centers: np.ndarray, classes: np.ndarray) -> np.ndarray | None:
+        """Sorted rows of the class of some center in ``centers`` whose cell is that center's
+        or a neighbour (every row within ``radius_m`` of one, and the far rows); None when a
+        center is too far out to hash."""
+        keys, hashed = self._keys(centers, np.asarray(classes, np.int64))
+        if not hashed.all():
+            return None
+        query = {
+            (c, x + dx, y + dy)
+            for c, x, y in set(map(tuple, keys.tolist()))
+            for dx in (-1, 0, 1)
+            for dy in (-1, 0, 1)
+        }
+        found: set[int] = set(self._far)
+        for key in query:
+            cell = self._cells.get(key)
+            if cell:
+                found.update(cell)
+        return np.array(sorted(found), np.int64)
 
 
 def _rows_of(table: LandmarkData, ids: np.ndarray) -> np.ndarray:
