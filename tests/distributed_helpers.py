@@ -5,7 +5,9 @@ The vehicle drives along +x (0.6 m per frame) past signs and lights 4 m apart on
 of the road; every frame sees the ones 3 to 20 m ahead. Optional faults, each guarded by a
 marker file so they happen once per test: ``kill_once`` (the process exits while reading
 frame ``fault_at``, as a worker killed by the OS) and ``fail_once`` (reading frame
-``fault_at`` raises OSError, as a transient I/O error). ``ground_points`` sets the scan size
+``fault_at`` raises OSError, as a transient I/O error); ``broken_at`` (reading that frame
+always raises DriveFormatError, as a truncated file) and ``broken_open`` (opening the drive
+raises DriveFormatError, as a malformed meta.json). ``ground_points`` sets the scan size
 (the benchmark uses larger scans); frames in ``empty_frames`` have no points (a sensor
 drop-out: tracks go on), frames in ``bare_frames`` show no landmark (tracks end).
 """
@@ -19,6 +21,7 @@ import numpy as np
 
 from mapping_helpers import camera
 from uplam.data import Calibration, Frame, PerceptionImage
+from uplam.datasets.folder import DriveFormatError
 from uplam.geometry import se3_from_se2
 
 MARKER = "fleet-drive.marker"
@@ -55,8 +58,13 @@ class FleetDriveLoader:
         ground_points: int = 1500,
         empty_frames: tuple[int, ...] = (),
         bare_frames: tuple[int, ...] = (),
+        broken_at: int | None = None,
+        broken_open: bool = False,
     ) -> None:
         self.path = Path(path)
+        if broken_open:
+            raise DriveFormatError(f"{self.path}/meta.json: not valid JSON (test fault)")
+        self.broken_at = broken_at
         self.frames = int(frames)
         self.seed = int(seed)
         self.t0 = float(t0)
@@ -84,6 +92,8 @@ class FleetDriveLoader:
         return self.frames
 
     def _fault(self, index: int) -> None:
+        if index == self.broken_at:
+            raise DriveFormatError(f"{self.path}/lidar/{index:06d}.bin: truncated (test fault)")
         if index != self.fault_at:
             return
         for marker, kill in ((self.kill_once, True), (self.fail_once, False)):

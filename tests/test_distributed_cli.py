@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +33,19 @@ class DriveB(FleetDriveLoader):
         return (path / "drive-b.marker").exists()
 
 
+class BrokenDrive(FleetDriveLoader):
+    """A drive whose frame 9 cannot be read (a truncated file), under its own name."""
+
+    name = "fleet-drive-broken"
+
+    def __init__(self, path, **options):
+        super().__init__(path, **{"frames": 12, "broken_at": 9, **options})
+
+    @classmethod
+    def detect(cls, path):
+        return (path / "broken.marker").exists()
+
+
 @pytest.fixture
 def drives(tmp_path, monkeypatch):
     monkeypatch.setitem(
@@ -39,6 +53,9 @@ def drives(tmp_path, monkeypatch):
     )
     monkeypatch.setitem(
         registry.BUILTIN_DATALOADERS, "fleet-drive-b", "test_distributed_cli:DriveB"
+    )
+    monkeypatch.setitem(
+        registry.BUILTIN_DATALOADERS, "fleet-drive-broken", "test_distributed_cli:BrokenDrive"
     )
     a = make_drive(tmp_path, "a")
     b = tmp_path / "b"
@@ -476,3 +493,79 @@ def test_a_rerun_removes_what_a_killed_build_left_on_this_machine(drives, tmp_pa
     assert again.exit_code == 0, again.output
     assert not killed.exists() and not scratch.exists()
     assert running.is_dir() and elsewhere.is_dir() and set_aside.is_dir()
+
+
+def _broken_drive(root):
+    bad = root / "bad"
+    bad.mkdir(parents=True)
+    (bad / "broken.marker").touch()
+    return bad
+
+
+def test_partial_maps_go_to_files_in_the_run_folder(drives, tmp_path, monkeypatch):
+    import uplam.distributed.partial as partial_mod
+    from uplam.distributed import DriveSpec, build_map
+
+    written = []
+    original = partial_mod.write_partial_file
+
+    def spy(partial, path):
+        written.append(Path(path))
+        return original(partial, path)
+
+    monkeypatch.setattr(partial_mod, "write_partial_file", spy)
+    out = tmp_path / "run"
+    args = ["map", *map(str, drives), "--out", str(out), "--set", "distributed.chunk_frames=6"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    # one file per partition, in a hidden folder of the run folder, removed at the end
+    assert len(written) == 6
+    assert all(p.parent.parent.parent == out for p in written), written
+    assert all(p.parent.parent.name.startswith(".partials.new-") for p in written)
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]
+    # bit-identical to the build that keeps the partial maps in memory
+    cfg = UplamConfig().with_overrides(["distributed.chunk_frames=6"])
+    in_memory = build_map([DriveSpec(str(d)) for d in drives], cfg).map
+    got = PanopticMap.load(out / "map.npz")
+    ra, rb = in_memory.raw_cells(), got.raw_cells()
+    for name in ra.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+
+
+@pytest.mark.parametrize("with_store", [False, True], ids=["in-process", "store"])
+def test_skip_bad_drives(drives, tmp_path, with_store):
+    if with_store:
+        pytest.importorskip("zarr")
+    a, b = drives
+    bad = _broken_drive(tmp_path)
+    out = tmp_path / "run"
+    args = ["map", str(a), str(bad), str(b), "--out", str(out), "--no-progress"]
+    args += ["--set", "distributed.chunk_frames=6"]
+    if with_store:
+        args += ["--store", str(tmp_path / "m.zarr")]
+    # without the option the build fails part-way, as before
+    failed = CliRunner().invoke(app, args)
+    assert failed.exit_code == 1 and "test fault" in failed.output, failed.output
+    result = CliRunner().invoke(app, [*args, "--skip-bad-drives"])
+    assert result.exit_code == 0, result.output
+    warnings = [line for line in result.output.splitlines() if line.startswith("warning:")]
+    assert warnings == [
+        f"warning: skipped drive {bad}: {bad}/lidar/000009.bin: truncated (test fault)"
+    ]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped_drives"] == [
+        {"drive": 1, "path": str(bad), "reason": f"{bad}/lidar/000009.bin: truncated (test fault)"}
+    ]
+    assert summary["frames"] == 34
+    assert_same_map(_reference(drives, UplamConfig()), PanopticMap.load(out / "map.npz"))
+    with (out / "frames.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["drive"]) for r in rows] == [0] * 24 + [2] * 10
+    # every drive bad: nothing to map, exit 1
+    other = _broken_drive(tmp_path / "more")
+    none = CliRunner().invoke(
+        app,
+        ["map", str(bad), str(other), "--out", str(tmp_path / "none"), "--skip-bad-drives"],
+    )
+    assert none.exit_code == 1, none.output
+    assert "every drive was skipped" in none.output

@@ -134,3 +134,19 @@ def test_failed_task_without_retries_raises(client, drives, tmp_path):
             _cfg(retries=0),
             client=client,
         )
+
+
+def test_bad_drive_is_skipped_on_the_cluster(client, drives, reference, tmp_path):
+    _wait_for_two_workers(client)
+    bad = make_drive(tmp_path, "bad")
+    a, b = _specs(drives)
+    broken = DriveSpec(str(bad), dataloader=LOADER, options={"frames": 12, "broken_at": 9})
+    cfg = _cfg().with_overrides(["distributed.skip_bad_drives=true"])
+    result = build_map([a, broken, b], cfg, client=client, store=tmp_path / "map.zarr")
+    assert [(s.drive, s.path) for s in result.skipped] == [(1, str(bad))]
+    assert "test fault" in result.skipped[0].reason
+    assert_same_map(reference, result.store.load(), same_ids=True)
+    # in memory on the workers (no store, no partial files) too
+    in_memory = build_map([a, broken, b], cfg, client=client)
+    assert [s.drive for s in in_memory.skipped] == [1]
+    assert_same_map(reference, in_memory.map, same_ids=True)

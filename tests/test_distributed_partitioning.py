@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -396,3 +397,122 @@ def test_gnss_drives_are_reopened_in_the_first_drives_world_frame():
     assert out[3].options == {"origin": [0, 0, 0]}  # an explicit origin stays
     same = [drive("a", a), drive("a2", a)]
     assert share_world_frame(same) == same
+
+
+def _assert_identical(a, b):
+    """The same cells, bit for bit, and the same landmark table, ids included."""
+    ra, rb = a.raw_cells(), b.raw_cells()
+    for name in ra.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+    la, lb = a.landmark_data, b.landmark_data
+    np.testing.assert_array_equal(la.ids, lb.ids)
+    np.testing.assert_array_equal(la.class_ids, lb.class_ids)
+    np.testing.assert_array_equal(la.num_points, lb.num_points)
+    np.testing.assert_allclose(la.point_sums, lb.point_sums, rtol=1e-12)
+
+
+def test_partials_dir_holds_the_partial_map_files(tmp_path, monkeypatch):
+    import uplam.distributed.partial as partial_mod
+
+    a, b = make_drive(tmp_path, "a"), make_drive(tmp_path, "b")
+    specs = [
+        DriveSpec(str(a), dataloader=LOADER, options={"frames": 10}),
+        DriveSpec(str(b), dataloader=LOADER, options={"frames": 7, "seed": 1, "x0": 3.0}),
+    ]
+    cfg = _cfg(4, 1, 2)
+    in_memory = build_map(specs, cfg)
+    written = []
+    original = partial_mod.write_partial_file
+
+    def spy(partial, path):
+        written.append(Path(path))
+        assert Path(path).parent.parent == tmp_path / "scratch"
+        return original(partial, path)
+
+    monkeypatch.setattr(partial_mod, "write_partial_file", spy)
+    (tmp_path / "scratch").mkdir()
+    from_files = build_map(specs, cfg, partials_dir=tmp_path / "scratch")
+    assert len(written) == from_files.partitions == 3 + 2
+    assert written[0].parent.name.startswith(".partials-")
+    assert list((tmp_path / "scratch").iterdir()) == []  # the build's folder is removed
+    _assert_identical(in_memory.map, from_files.map)
+    with pytest.raises(FileNotFoundError, match="partials_dir"):
+        build_map(specs, cfg, partials_dir=tmp_path / "missing")
+
+
+def _fleet(tmp_path, bad_options):
+    a, bad, b = (make_drive(tmp_path, n) for n in ("a", "bad", "b"))
+    good_a = DriveSpec(str(a), dataloader=LOADER, options={"frames": 10})
+    good_b = DriveSpec(str(b), dataloader=LOADER, options={"frames": 7, "seed": 1, "x0": 3.0})
+    broken = DriveSpec(str(bad), dataloader=LOADER, options={"frames": 9, **bad_options})
+    return good_a, broken, good_b
+
+
+@pytest.mark.parametrize(
+    "bad_options", [{"broken_at": 5}, {"broken_open": True}], ids=["frame", "open"]
+)
+def test_skip_bad_drives_gives_the_map_of_the_other_drives(tmp_path, bad_options):
+    from uplam.distributed.build import SkippedDrive, failed_part_way
+
+    good_a, broken, good_b = _fleet(tmp_path, bad_options)
+    cfg = _cfg(4, 1, 2)
+    with pytest.raises(ValueError, match="test fault"):
+        build_map([good_a, broken, good_b], cfg)  # without the option: as before
+    expected = build_map([good_a, good_b], cfg)
+    for partials_dir in (None, tmp_path):
+        got = build_map(
+            [good_a, broken, good_b], cfg, skip_bad_drives=True, partials_dir=partials_dir
+        )
+        assert got.skipped == (SkippedDrive(1, broken.path, got.skipped[0].reason),)
+        assert "test fault" in got.skipped[0].reason
+        _assert_identical(expected.map, got.map)
+        assert sorted(set(got.reports["drive"].tolist())) == [0, 2]  # indices as given
+        assert got.counters == expected.counters
+    # the configuration's switch does the same
+    on = cfg.with_overrides(["distributed.skip_bad_drives=true"])
+    assert len(build_map([good_a, broken, good_b], on).skipped) == 1
+    with pytest.raises(ValueError, match="every drive was skipped") as info:
+        build_map([broken], on)
+    assert failed_part_way(info.value)
+
+
+def test_skip_bad_drives_into_a_store(tmp_path):
+    pytest.importorskip("zarr")
+    good_a, broken, good_b = _fleet(tmp_path, {"broken_at": 8})
+    cfg = _cfg(4, 1, 2)
+    expected = build_map([good_a, good_b], cfg)
+    got = build_map([good_a, broken, good_b], cfg, skip_bad_drives=True, store=tmp_path / "m.zarr")
+    assert [s.drive for s in got.skipped] == [1]
+    _assert_identical(expected.map, got.store.load())
+    assert not any(".partials" in p.name for p in tmp_path.iterdir())
+
+
+def test_skip_bad_drives_retries_a_transient_error_first(drive, tmp_path):
+    cfg = _cfg(4, 1, 2)
+    spec = DriveSpec(str(drive), dataloader=LOADER, options={"frames": 10})
+    flaky = DriveSpec(
+        str(drive),
+        dataloader=LOADER,
+        options={"frames": 10, "fail_once": str(tmp_path / "f"), "fault_at": 6},
+    )
+    got = build_map([flaky], cfg, skip_bad_drives=True)
+    assert (tmp_path / "f").exists() and got.skipped == ()
+    _assert_identical(build_map([spec], cfg).map, got.map)
+
+
+def test_one_registry_per_build(tmp_path, monkeypatch):
+    from uplam.data import registry
+
+    monkeypatch.setitem(registry.BUILTIN_DATALOADERS, "fleet-drive", LOADER)
+    calls = []
+    original = registry.DataloaderRegistry.default.__func__
+
+    def counting(cls):
+        calls.append(1)
+        return original(cls)
+
+    monkeypatch.setattr(registry.DataloaderRegistry, "default", classmethod(counting))
+    drives = [make_drive(tmp_path, f"d{i}") for i in range(4)]
+    # guessed loaders (no dataloader given): one registry for all four drives
+    result = build_map([str(d) for d in drives], _cfg(100, 1, 2))
+    assert result.partitions == 4 and len(calls) == 1

@@ -200,11 +200,12 @@ def _write_tables(
 
 def map_command(
     datasets: Annotated[
-        list[Path],
+        list[Path] | None,
         typer.Argument(
-            help="The drive(s): folders or files a dataloader reads; several drives make one map."
+            help="The drive(s): folders or files a dataloader reads; several drives make one map.",
+            show_default=False,
         ),
-    ],
+    ] = None,
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", help="Output folder (default: results/<timestamp>/)."),
@@ -264,6 +265,16 @@ def map_command(
             "--scheduler: OUT/map.zarr).",
         ),
     ] = None,
+    skip_bad_drives: Annotated[
+        bool | None,
+        typer.Option(
+            "--skip-bad-drives/--no-skip-bad-drives",
+            help="Several drives: leave out a drive that cannot be read (truncated or "
+            "malformed files, I/O errors) with a warning instead of failing the build "
+            "(default: distributed.skip_bad_drives, off). Exit 1 if no drive could be mapped.",
+            show_default=False,
+        ),
+    ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Build a panoptic BEV map of a drive (all three aggregators).
@@ -291,6 +302,9 @@ def map_command(
             cfg = cfg.with_overrides([f"mapping.method={method}"])
     except ConfigError as exc:
         raise _fail(str(exc)) from None
+    datasets = list(datasets or [])
+    if not datasets:
+        raise _fail("give at least one drive (DATASET...)")
     if len(datasets) > 1 or scheduler is not None or store is not None:
         from uplam.distributed.cli import fleet_map
 
@@ -314,6 +328,7 @@ def map_command(
                     workers=workers,
                     store=store,
                     progress=progress,
+                    skip_bad_drives=skip_bad_drives,
                 )
         except typer.Exit as exc:
             if exc.exit_code:

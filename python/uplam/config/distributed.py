@@ -24,3 +24,8 @@ class DistributedConfig(ConfigModel):
     merge_fan_in: int = Field(4, ge=2, le=64, description="pieces merged per reduction task")
     retries: int = Field(2, ge=0, description="re-runs of a task that raised an exception")
     compression_level: int = Field(5, ge=0, le=9, description="Blosc/zstd level of the store")
+    skip_bad_drives: bool = Field(
+        False,
+        description="leave out a drive that cannot be read (malformed or truncated files, "
+        "I/O errors) instead of failing the build; the map is that of the other drives",
+    )

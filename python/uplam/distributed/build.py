@@ -52,10 +52,12 @@ from uplam.distributed.executor import DaskExecutor, LocalExecutor, connect
 from uplam.distributed.landmarks import LandmarkRemap, merge_landmark_tables
 from uplam.distributed.partial import (
     CellBlock,
+    DriveFailure,
     GridSpec,
     PartialSummary,
     build_partial,
     build_partial_file,
+    build_partial_or_failure,
     empty_raw,
     merge_pieces,
     partial_file_name,
@@ -67,16 +69,27 @@ from uplam.mapping.landmarks import LandmarkData, consolidate_landmarks
 from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
 
 
+@dataclass(frozen=True)
+class SkippedDrive:
+    """A drive left out of the map by ``skip_bad_drives``: drive (its index in the drives
+    given to :func:`build_map`), path (as given), reason (the error's text)."""
+
+    drive: int
+    path: str
+    reason: str
+
+
 @dataclass(frozen=True, eq=False)
 class BuildResult:
     """What :func:`build_map` produced.
 
     store: the tile store (when a store path was given), else None; map: the map in memory
     (when no store path was given), else None; landmarks: the merged landmark data; reports:
-    per-frame columns (``drive``, ``index``, ``timestamp`` and the counters of
-    :class:`uplam.mapping.FrameReport`; (F,) arrays, drives and frames in order); counters:
-    their totals;
-    partitions, blocks, workers: the size of the job; timings_s: seconds per stage.
+    per-frame columns (``drive``: the index in the drives given, ``index``, ``timestamp`` and
+    the counters of :class:`uplam.mapping.FrameReport`; (F,) arrays, drives and frames in
+    order); counters: their totals;
+    partitions, blocks, workers: the size of the job; timings_s: seconds per stage; skipped:
+    the drives left out (``skip_bad_drives``), in drive order.
     """
 
     store: Any
@@ -88,6 +101,7 @@ class BuildResult:
     blocks: int
     workers: int
     timings_s: dict[str, float] = field(default_factory=dict)
+    skipped: tuple[SkippedDrive, ...] = ()
 
     def open_map(self) -> PanopticMap:
         """The whole map in memory (from the store when there is one)."""
@@ -126,6 +140,8 @@ def build_map(
     overwrite: bool = False,
     registry: DataloaderRegistry | None = None,
     progress: bool = False,
+    partials_dir: str | Path | None = None,
+    skip_bad_drives: bool | None = None,
 ) -> BuildResult:
     """Build one map from ``drives`` (see the module docstring).
 
@@ -139,6 +155,16 @@ def build_map(
     unfinished store it created at a path that did not exist before (a store it overwrote
     stays, incomplete, and is refused on open). Raises ValueError / FileNotFoundError /
     ImportError on bad input before any task runs.
+
+    partials_dir: an existing folder for the partial maps' files (``.partials-<run id>``
+    inside it, removed at the end), so that memory does not grow with the number of
+    partitions; every worker must see it at the same path. Default: beside the store when
+    there is one, else the partial maps stay in memory (this process's, or the workers').
+    skip_bad_drives (default: ``distributed.skip_bad_drives``): a drive that cannot be
+    opened (:class:`~uplam.datasets.folder.DriveFormatError`, OSError) or whose partition
+    raises one of :func:`~uplam.distributed.partial.drive_read_errors` is left out, all its
+    partitions with it, and listed in ``BuildResult.skipped``: the map is that of the other
+    drives, bit for bit. When every drive is left out, ValueError (:func:`failed_part_way`).
     """
     cfg = config if config is not None else UplamConfig()
     specs = [d if isinstance(d, DriveSpec) else DriveSpec(str(d)) for d in drives]
@@ -152,9 +178,22 @@ def build_map(
         _zarr()
         if Path(store).exists() and not overwrite:
             raise FileExistsError(f"{store}: already exists (pass overwrite=True to replace it)")
-    resolved = share_world_frame([s.resolved(registry, cfg.taxonomy()) for s in specs])
-    _refuse_overlapping_frames(resolved)
     dist = cfg.distributed
+    skip = dist.skip_bad_drives if skip_bad_drives is None else bool(skip_bad_drives)
+    scratch_parent = None
+    if partials_dir is not None:
+        scratch_parent = Path(partials_dir).expanduser().resolve()
+        if not scratch_parent.is_dir():
+            raise FileNotFoundError(f"partials_dir: {partials_dir} is not an existing folder")
+    # one registry for the whole build (the default one scans the installed entry points)
+    reg = registry if registry is not None else DataloaderRegistry.default()
+    kept, skipped = _resolve_drives(specs, reg, cfg, skip)
+    if not kept:
+        error = ValueError(_all_failed(skipped))
+        _mark_part_way(error)
+        raise error
+    resolved = share_world_frame([d for _, d in kept])
+    _refuse_overlapping_frames(resolved)
     context: AbstractContextManager[Any]
     if client is not None:
         context = nullcontext(DaskExecutor(client, dist.retries))
@@ -169,13 +208,18 @@ def build_map(
     scratch: Path | None = None
     try:
         with context as executor:
-            job = _Job(executor, cfg, plan_partitions(resolved, dist.chunk_frames), progress)
+            partitions = plan_partitions(resolved, dist.chunk_frames)
+            job = _Job(executor, cfg, partitions, progress, skip, [i for i, _ in kept])
+            job.skipped = skipped
+            job.given_paths = [spec.path for spec in specs]
             try:
-                if where is None:
-                    return job.run(None, None, overwrite)
                 # named per build: never a user's folder, never another build's scratch
-                scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
-                scratch.mkdir(parents=True)
+                if scratch_parent is not None:
+                    scratch = scratch_parent / f".partials-{job.run_id}"
+                elif where is not None:
+                    scratch = where.with_name(f"{where.name}.partials-{job.run_id}")
+                if scratch is not None:
+                    scratch.mkdir(parents=True)
                 return job.run(where, scratch, overwrite)
             except Exception as exc:
                 _mark_part_way(exc)
@@ -206,6 +250,36 @@ def failed_part_way(exc: BaseException) -> bool:
     return bool(getattr(exc, _PART_WAY, False))
 
 
+def _resolve_drives(
+    specs: list[DriveSpec], registry: DataloaderRegistry, cfg: UplamConfig, skip: bool
+) -> tuple[list[tuple[int, ResolvedDrive]], tuple[SkippedDrive, ...]]:
+    """The drives resolved, with their indices; with ``skip``, a drive that cannot be opened
+    (a malformed drive folder, a missing or unreadable file) is listed as skipped instead of
+    refusing the build (a loader that cannot be guessed, other classes than the
+    configuration's or bad options are refused in any case)."""
+    from uplam.datasets.folder import DriveFormatError
+
+    kept: list[tuple[int, ResolvedDrive]] = []
+    skipped: list[SkippedDrive] = []
+    taxonomy = cfg.taxonomy()
+    for i, spec in enumerate(specs):
+        try:
+            kept.append((i, spec.resolved(registry, taxonomy)))
+        except (DriveFormatError, OSError) as exc:
+            if not skip:
+                raise
+            skipped.append(SkippedDrive(i, spec.path, str(exc) or type(exc).__name__))
+    return kept, tuple(skipped)
+
+
+def _all_failed(skipped: Sequence[SkippedDrive]) -> str:
+    first = skipped[0]
+    return (
+        f"every drive was skipped ({len(skipped)}, none could be read); the first: "
+        f"{first.path}: {first.reason}"
+    )
+
+
 def _refuse_overlapping_frames(drives: list[ResolvedDrive]) -> None:
     """A frame given twice would be counted twice: refuse drives whose frame ranges of one
     path overlap (the same drive cut into disjoint ranges is fine)."""
@@ -224,9 +298,20 @@ class _Job:
     """One build: submits the tasks of the module docstring's steps 1-4 to ``executor``."""
 
     def __init__(
-        self, executor: Any, cfg: UplamConfig, partitions: list[Partition], progress: bool
+        self,
+        executor: Any,
+        cfg: UplamConfig,
+        partitions: list[Partition],
+        progress: bool,
+        skip_bad: bool = False,
+        drive_ids: list[int] | None = None,
     ) -> None:
         self.executor = executor
+        self.skip_bad = skip_bad
+        # the index, among the drives given, of each drive of the job (some may be skipped)
+        self.drive_ids = drive_ids
+        self.skipped: tuple[SkippedDrive, ...] = ()
+        self.given_paths: list[str] = []
         self.cfg = cfg
         self.cfg_data = cfg.model_dump(mode="json")
         self.grid = GridSpec.from_config(cfg)
@@ -241,7 +326,9 @@ class _Job:
         """A task key unique to this build, readable on the Dask dashboard."""
         return "-".join(["uplam", kind, self.run_id, *map(str, parts)])
 
-    def build_partials(self, scratch: Path | None) -> tuple[list[Any], list[PartialSummary]]:
+    def build_partials(
+        self, scratch: Path | None
+    ) -> tuple[list[Any], list[PartialSummary | DriveFailure]]:
         """Step 1: a handle per partition for the block cuts (a file path when the partial
         maps go to ``scratch``, else the future holding the map) and the summaries."""
         ex = self.executor
@@ -257,14 +344,15 @@ class _Job:
                     p,
                     self.cfg_data,
                     str(scratch),
+                    self.skip_bad,
                     key=self.key("partial", p.index),
                 )
                 for p in parts
             ]
         else:
+            build = build_partial_or_failure if self.skip_bad else build_partial
             handles = [
-                ex.submit(build_partial, p, self.cfg_data, key=self.key("partial", p.index))
-                for p in parts
+                ex.submit(build, p, self.cfg_data, key=self.key("partial", p.index)) for p in parts
             ]
             summaries = [
                 ex.submit(summarize, h, key=self.key("summary", i)) for i, h in enumerate(handles)
@@ -307,7 +395,8 @@ class _Job:
         from uplam.distributed import store as tile_store
 
         cfg, t0 = self.cfg, time.perf_counter()
-        handles, summaries = self.build_partials(scratch)
+        handles, gathered = self.build_partials(scratch)
+        summaries = self.leave_out_failed(gathered)
         self.timings["partials"] = time.perf_counter() - t0
 
         t1 = time.perf_counter()
@@ -318,10 +407,11 @@ class _Job:
             # as MapBuilder.final_map: one landmark per object, tracks broken by misses re-joined
             landmarks, old, new = consolidate_landmarks(landmarks, cfg.landmarks.track_radius_m)
             remaps = [r.then(LandmarkRemap(old, new)) for r in remaps]
-        touching: dict[tuple[int, int], list[int]] = {}
-        for s in summaries:
+        # per block, the partial maps observing it: (partition index, row of the summaries)
+        touching: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for row, s in enumerate(summaries):
             for bx, by in s.blocks:
-                touching.setdefault((int(bx), int(by)), []).append(s.partition)
+                touching.setdefault((int(bx), int(by)), []).append((s.partition, row))
         blocks = sorted(touching, key=lambda b: (b[1], b[0]))
         target = None
         if store is not None:
@@ -338,7 +428,7 @@ class _Job:
         roots = [
             self.reduce_block(
                 block,
-                [(handles[i], remaps[i]) for i in touching[block]],
+                [(handles[i], remaps[row]) for i, row in touching[block]],
                 scratch is not None,
                 target,
             )
@@ -362,6 +452,9 @@ class _Job:
         reports = {
             name: np.concatenate([r[name] for r in with_rows]) for name in (with_rows or [{}])[0]
         }
+        if self.drive_ids is not None and "drive" in reports:
+            # the drives' indices among those given (the job's differ when some were skipped)
+            reports["drive"] = np.asarray(self.drive_ids, np.int64)[reports["drive"]]
         return BuildResult(
             store=opened,
             map=in_memory,
@@ -372,7 +465,31 @@ class _Job:
             blocks=len(blocks),
             workers=self.executor.workers,
             timings_s=self.timings,
+            skipped=self.skipped,
         )
+
+    def leave_out_failed(
+        self, gathered: list[PartialSummary | DriveFailure]
+    ) -> list[PartialSummary]:
+        """The summaries of the drives of which every partition was built; the others'
+        drives are added to ``skipped`` (one entry per drive, the reason of its first failed
+        partition). Raises ValueError when no drive is left."""
+        failed: dict[int, DriveFailure] = {}
+        for s in gathered:
+            if isinstance(s, DriveFailure):
+                failed.setdefault(s.drive, s)
+        if not failed:
+            return [s for s in gathered if not isinstance(s, DriveFailure)]
+        ids = self.drive_ids or list(range(1 + max(p.drive for p in self.partitions)))
+        paths = {ids[p.drive]: p.source.path for p in self.partitions}
+        for i, path in enumerate(self.given_paths):
+            paths[i] = path
+        new = [SkippedDrive(ids[d], paths[ids[d]], f.reason) for d, f in failed.items()]
+        self.skipped = tuple(sorted([*self.skipped, *new], key=lambda s: s.drive))
+        kept = [s for s in gathered if not isinstance(s, DriveFailure) and s.drive not in failed]
+        if not kept:
+            raise ValueError(_all_failed(self.skipped))
+        return kept
 
 
 def _assemble(

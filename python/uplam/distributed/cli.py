@@ -165,6 +165,7 @@ def fleet_map(
     workers: int | None,
     store: Path | None,
     progress: bool = True,
+    skip_bad_drives: bool | None = None,
 ) -> None:
     """Build one map of ``datasets`` and write the run folder (see the module docstring)."""
     from uplam.cli.map_cmd import (
@@ -234,8 +235,17 @@ def fleet_map(
             raise _fail(f"{final_path}: not a uplam tile store; remove it or choose another --out")
         _remove_killed_builds(final_path)
         store_path = _new_store_path(final_path)
+    partials_dir = None
+    if store_path is None and scheduler is None:
+        # in this process without a store: the partial maps go to files in the run folder
+        # (a hidden folder of this build, removed at the end), not into memory; a build with
+        # a store keeps them beside it
+        partials_dir = _new_store_path(run_dir / "partials")
+        _remove_killed_builds(run_dir / "partials")
     try:
         try:
+            if partials_dir is not None:
+                partials_dir.mkdir()
             result = build_map(
                 specs,
                 cfg,
@@ -244,6 +254,8 @@ def fleet_map(
                 store=store_path,
                 registry=registry,
                 progress=progress,
+                partials_dir=partials_dir,
+                skip_bad_drives=skip_bad_drives,
             )
             # before the folder's first new file: an earlier run's summary (and a single-drive
             # run's metrics.json, which this build does not write) would describe other files
@@ -255,9 +267,14 @@ def fleet_map(
             if final_path is not None and store_path is not None:
                 shutil.rmtree(store_path, ignore_errors=True)
             raise
+        finally:
+            if partials_dir is not None:
+                shutil.rmtree(partials_dir, ignore_errors=True)
     except (KeyError, ValueError, FileNotFoundError, FileExistsError, ImportError, OSError) as exc:
         # refused before the work (2), or failed while the tasks ran (1)
         raise _fail(_message(exc), code=1 if failed_part_way(exc) else 2) from None
+    for skipped in result.skipped:
+        typer.echo(f"warning: skipped drive {skipped.path}: {skipped.reason}", err=True)
     if final_path is not None and result.store is not None:
         from uplam.distributed.store import TileStore
 
@@ -293,6 +310,10 @@ def fleet_map(
     window = built.window()
     summary: dict[str, Any] = {
         "datasets": [str(p) for p in datasets],
+        # drives left out by --skip-bad-drives (index into datasets, path, why)
+        "skipped_drives": [
+            {"drive": s.drive, "path": s.path, "reason": s.reason} for s in result.skipped
+        ],
         "method": cfg.mapping.method,
         "perception": perception,
         "poses": poses,
@@ -319,8 +340,10 @@ def fleet_map(
         summary["store_bytes_per_cell"] = round(disk / num_cells, 2) if num_cells else None
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     c = result.counters
+    left_out = f" ({len(result.skipped)} skipped)" if result.skipped else ""
     typer.echo(
-        f"mapped {c.get('frames', 0)} frames of {len(datasets)} drive(s) in "
+        f"mapped {c.get('frames', 0)} frames of {len(datasets) - len(result.skipped)} "
+        f"drive(s){left_out} in "
         f"{result.partitions} partitions on {result.workers} worker(s): "
         f"{c.get('integrated', 0)} points integrated, {c.get('dropped', 0)} dropped; "
         f"{num_cells} cells, {len(result.landmarks)} landmarks -> {run_dir}"

@@ -252,9 +252,58 @@ def build_partial(partition: Partition, config: Mapping[str, Any]) -> PartialMap
     )
 
 
-def summarize(partial: PartialMap) -> PartialSummary:
-    """:meth:`PartialMap.summary` as a function (a task of its own)."""
+def summarize(partial: PartialMap | DriveFailure) -> PartialSummary | DriveFailure:
+    """:meth:`PartialMap.summary` as a function (a task of its own); a failure as it is."""
+    if isinstance(partial, DriveFailure):
+        return partial
     return partial.summary()
+
+
+@dataclass(frozen=True)
+class DriveFailure:
+    """A partition whose drive could not be read: partition, drive (indices of the job),
+    path (the drive's), reason (the error's type and text)."""
+
+    partition: int
+    drive: int
+    path: str
+    reason: str
+
+
+def drive_read_errors() -> tuple[type[BaseException], ...]:
+    """The errors that mean a drive's data cannot be read (what ``skip_bad_drives`` skips):
+    OSError (a missing, unreadable or vanished file), ValueError (malformed data; the drive
+    folder's :class:`~uplam.datasets.folder.DriveFormatError` is one, so is a frame without a
+    pose), EOFError and zipfile.BadZipFile (truncated NPZ/ZIP members). Programming errors
+    (TypeError, AttributeError, ...), MemoryError and KeyboardInterrupt are not among them."""
+    import zipfile
+
+    return (OSError, ValueError, EOFError, zipfile.BadZipFile)
+
+
+def build_partial_or_failure(
+    partition: Partition, config: Mapping[str, Any]
+) -> PartialMap | DriveFailure:
+    """:func:`build_partial`, or a :class:`DriveFailure` when reading the drive raised one
+    of :func:`drive_read_errors`. OSError other than a missing file is tried again up to
+    ``distributed.retries`` times first (as Dask re-runs a task that raised), so a transient
+    I/O error does not drop a drive; malformed data is not retried."""
+    retries = int(dict(config).get("distributed", {}).get("retries", 0))
+    errors = drive_read_errors()
+    for attempt in range(retries + 1):
+        try:
+            return build_partial(partition, config)
+        except errors as exc:
+            transient = isinstance(exc, OSError) and not isinstance(exc, FileNotFoundError)
+            if transient and attempt < retries:
+                continue
+            return DriveFailure(
+                partition.index,
+                partition.drive,
+                partition.source.path,
+                str(exc) or type(exc).__name__,
+            )
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 @dataclass(frozen=True, eq=False)
@@ -367,11 +416,17 @@ def read_partial_block(path: str | Path, block: tuple[int, int]) -> RawCells:
 
 
 def build_partial_file(
-    partition: Partition, config: Mapping[str, Any], scratch: str
-) -> PartialSummary:
+    partition: Partition, config: Mapping[str, Any], scratch: str, skip_bad: bool = False
+) -> PartialSummary | DriveFailure:
     """:func:`build_partial`, the cells written to ``scratch/partial-NNNNNNN.npz``; returns
-    the summary (a rerun after a lost worker rewrites the same file)."""
-    partial = build_partial(partition, config)
+    the summary (a rerun after a lost worker rewrites the same file). With ``skip_bad``, as
+    :func:`build_partial_or_failure` (a drive that cannot be read gives a
+    :class:`DriveFailure` and no file)."""
+    partial = build_partial_or_failure(partition, config) if skip_bad else None
+    if isinstance(partial, DriveFailure):
+        return partial
+    if partial is None:
+        partial = build_partial(partition, config)
     write_partial_file(partial, Path(scratch) / partial_file_name(partition.index))
     return partial.summary()
 
