@@ -500,6 +500,37 @@ def test_skip_bad_drives_retries_a_transient_error_first(drive, tmp_path):
     _assert_identical(build_map([spec], cfg).map, got.map)
 
 
+def test_the_same_drive_through_another_path_is_refused(tmp_path):
+    import os
+
+    a = make_drive(tmp_path, "a")
+    (a / "meta.json").write_text("{}")
+    # a folder of hard links to a's files (cp -al): another folder, the same meta.json
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    for f in a.iterdir():
+        os.link(f, linked / f.name)
+    # a real copy cannot be told apart (documented)
+    copy = make_drive(tmp_path, "copy")
+    (copy / "meta.json").write_text("{}")
+    (tmp_path / "alias").symlink_to(a)
+
+    def spec(path, start=0, stop=None):
+        return DriveSpec(
+            str(path), dataloader=LOADER, options={"frames": 6}, start=start, stop=stop
+        )
+
+    cfg = _cfg(4, 1, 2)
+    for other in (linked, tmp_path / "alias"):
+        with pytest.raises(ValueError, match="counted twice"):
+            build_map([spec(a), spec(other)], cfg)
+    with pytest.raises(ValueError, match=f"the same drive as {a}"):
+        build_map([spec(a), spec(linked)], cfg)
+    # disjoint frame ranges of the same drive through either path are fine, and so is a copy
+    assert build_map([spec(a, 0, 3), spec(linked, 3)], cfg).counters["frames"] == 6
+    assert build_map([spec(a), spec(copy)], cfg).counters["frames"] == 12
+
+
 def test_one_registry_per_build(tmp_path, monkeypatch):
     from uplam.data import registry
 

@@ -27,6 +27,7 @@ single-process build does.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 import uuid
@@ -280,18 +281,38 @@ def _all_failed(skipped: Sequence[SkippedDrive]) -> str:
     )
 
 
+def _identities(path: str) -> list[tuple[int, int]]:
+    """(st_dev, st_ino) of a drive's path and, for a folder, of its ``meta.json``: the same
+    drive reached through another path (a bind mount, a hard-linked file or a copy made with
+    hard links) has the same ones. A copy of the files cannot be told apart cheaply."""
+    out = []
+    for p in (path, os.path.join(path, "meta.json")):
+        try:
+            st = os.stat(p)
+        except OSError:
+            continue
+        out.append((st.st_dev, st.st_ino))
+    return out
+
+
 def _refuse_overlapping_frames(drives: list[ResolvedDrive]) -> None:
     """A frame given twice would be counted twice: refuse drives whose frame ranges of one
-    path overlap (the same drive cut into disjoint ranges is fine)."""
-    seen: dict[str, list[tuple[int, int]]] = {}
+    drive overlap (the same drive cut into disjoint ranges is fine). The same drive is the
+    same resolved path (symbolic links followed), the same folder or file (device and inode)
+    or the same ``meta.json`` (a folder of hard links to another's files)."""
+    seen: dict[object, list[tuple[int, int, str]]] = {}
     for d in drives:
-        for start, stop in seen.get(d.path, []):
-            if d.start < stop and start < d.stop:
-                raise ValueError(
-                    f"drives: {d.path} frames {d.start}..{d.stop} overlap frames "
-                    f"{start}..{stop} given before (they would be counted twice)"
-                )
-        seen.setdefault(d.path, []).append((d.start, d.stop))
+        keys: list[object] = [d.path, *_identities(d.path)]
+        for key in keys:
+            for start, stop, path in seen.get(key, []):
+                if d.start < stop and start < d.stop:
+                    alias = "" if path == d.path else f" (the same drive as {path})"
+                    raise ValueError(
+                        f"drives: {d.path} frames {d.start}..{d.stop} overlap frames "
+                        f"{start}..{stop} given before{alias} (they would be counted twice)"
+                    )
+        for key in dict.fromkeys(keys):
+            seen.setdefault(key, []).append((d.start, d.stop, d.path))
 
 
 class _Job:
