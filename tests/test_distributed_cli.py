@@ -569,3 +569,35 @@ def test_skip_bad_drives(drives, tmp_path, with_store):
     )
     assert none.exit_code == 1, none.output
     assert "every drive was skipped" in none.output
+
+
+def test_drives_from_a_list_file_and_stdin(drives, tmp_path, monkeypatch):
+    a, b = drives
+    listing = tmp_path / "lists" / "drives.txt"
+    listing.parent.mkdir()
+    # relative paths are relative to the list file's folder
+    listing.write_text(f"# the fleet\n\n  ../{b.name}  \n   # {a}\n")
+    out = tmp_path / "run"
+    result = CliRunner().invoke(
+        app, ["map", str(a), "--drives-from", str(listing), "--out", str(out), "--no-progress"]
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["datasets"] == [str(a), str(listing.parent / ".." / b.name)]
+    assert summary["frames"] == 34
+    # '-' reads standard input, relative paths from the current folder
+    monkeypatch.chdir(tmp_path)
+    out2 = tmp_path / "run2"
+    result = CliRunner().invoke(
+        app,
+        ["map", "--drives-from", "-", "--out", str(out2), "--no-progress"],
+        input=f"{a.name}\n# comment\n{b}\n",
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads((out2 / "summary.json").read_text())["datasets"] == [a.name, str(b)]
+    assert_same_map(_reference(drives, UplamConfig()), PanopticMap.load(out2 / "map.npz"))
+    # no drive at all, or an unreadable list: refused
+    empty = CliRunner().invoke(app, ["map", "--drives-from", "-"], input="# none\n")
+    assert empty.exit_code == 2 and "at least one drive" in empty.output
+    missing = CliRunner().invoke(app, ["map", "--drives-from", str(tmp_path / "nope.txt")])
+    assert missing.exit_code == 2 and "--drives-from: cannot read" in missing.output

@@ -198,11 +198,38 @@ def _write_tables(
     return files
 
 
+def read_drive_list(source: str) -> list[Path]:
+    """The drive paths of a list file (``--drives-from``): one path per line; blank lines and
+    lines starting with ``#`` (after spaces) are ignored, spaces around a path are stripped.
+    ``-`` reads standard input. A relative path is relative to the list file's folder (to the
+    current folder for standard input), so a list travels with the drives it names."""
+    import sys
+
+    if source == "-":
+        text, base = sys.stdin.read(), None
+    else:
+        list_file = Path(source).expanduser()
+        try:
+            text = list_file.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"--drives-from: cannot read {source} ({exc})") from None
+        base = list_file.parent
+    paths = []
+    for line in text.splitlines():
+        entry = line.strip()
+        if not entry or entry.startswith("#"):
+            continue
+        path = Path(entry).expanduser()
+        paths.append(path if base is None or path.is_absolute() else base / path)
+    return paths
+
+
 def map_command(
     datasets: Annotated[
         list[Path] | None,
         typer.Argument(
-            help="The drive(s): folders or files a dataloader reads; several drives make one map.",
+            help="The drive(s): folders or files a dataloader reads; several drives make one "
+            "map (more with --drives-from).",
             show_default=False,
         ),
     ] = None,
@@ -265,6 +292,15 @@ def map_command(
             "--scheduler: OUT/map.zarr).",
         ),
     ] = None,
+    drives_from: Annotated[
+        str | None,
+        typer.Option(
+            "--drives-from",
+            help="Read more drive paths from this file (one per line, '#' comments; "
+            "relative paths relative to the file's folder; '-': standard input), after the "
+            "positional ones.",
+        ),
+    ] = None,
     skip_bad_drives: Annotated[
         bool | None,
         typer.Option(
@@ -303,8 +339,13 @@ def map_command(
     except ConfigError as exc:
         raise _fail(str(exc)) from None
     datasets = list(datasets or [])
+    if drives_from is not None:
+        try:
+            datasets += read_drive_list(drives_from)
+        except ValueError as exc:
+            raise _fail(str(exc)) from None
     if not datasets:
-        raise _fail("give at least one drive (DATASET...)")
+        raise _fail("give at least one drive (DATASET... or --drives-from FILE)")
     if len(datasets) > 1 or scheduler is not None or store is not None:
         from uplam.distributed.cli import fleet_map
 
