@@ -85,6 +85,10 @@ def test_two_drives_in_process(drives, tmp_path):
     with (out / "frames.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [int(r["drive"]) for r in rows] == [0] * 24 + [1] * 10
+    # the drive's path as given, as the last column (the columns before it unchanged)
+    assert list(rows[0])[:3] == ["drive", "index", "timestamp"]
+    assert list(rows[0])[-1] == "drive_path"
+    assert [r["drive_path"] for r in rows] == [str(drives[0])] * 24 + [str(drives[1])] * 10
 
 
 @pytest.mark.slow
@@ -561,6 +565,7 @@ def test_skip_bad_drives(drives, tmp_path, with_store):
     with (out / "frames.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [int(r["drive"]) for r in rows] == [0] * 24 + [2] * 10
+    assert {r["drive_path"] for r in rows} == {str(a), str(b)}
     # every drive bad: nothing to map, exit 1
     other = _broken_drive(tmp_path / "more")
     none = CliRunner().invoke(

@@ -5,7 +5,12 @@ multi-drive / distributed path of ``uplam map`` (the single-drive, single-proces
 Outputs in the run folder: ``map.zarr`` (the tile store; with a scheduler or ``--store``),
 ``map.npz`` and the image exports when the map has at most ``NPZ_MAX_CELLS`` cells (larger
 maps are queried window by window from the store), ``landmarks.csv``, ``frames.csv`` (one row
-per frame, with a ``drive`` column), ``config.yaml`` and ``summary.json``.
+per frame, with a first column ``drive``, the index in ``summary.json``'s ``datasets``, and a
+last column ``drive_path``), ``config.yaml`` and ``summary.json`` (with ``skipped_drives``).
+
+In this process without a store, the partial maps go to files in a hidden folder of the run
+folder (``.partials.new-*``, removed at the end; one a killed build left is removed by the next
+build on this machine), not into memory; with a store they go beside it.
 
 A rerun into the same folder builds its ``map.zarr`` in a hidden folder beside the old one
 (``.map.zarr.new-*``) and puts it in place only once it is complete: a build that fails or is
@@ -306,7 +311,8 @@ def fleet_map(
             err=True,
         )
     landmark_source: Any = panoptic_map if panoptic_map is not None else result.store
-    files.update(_write_tables(run_dir, landmark_source, _frames_csv(result.reports), cfg))
+    frames_csv = _frames_csv(result.reports, [str(p) for p in datasets])
+    files.update(_write_tables(run_dir, landmark_source, frames_csv, cfg))
     window = built.window()
     summary: dict[str, Any] = {
         "datasets": [str(p) for p in datasets],
@@ -350,16 +356,21 @@ def fleet_map(
     )
 
 
-def _frames_csv(columns: dict[str, Any]) -> str:
-    """One CSV row per frame from the report columns."""
+def _frames_csv(columns: dict[str, Any], paths: list[str] | None = None) -> str:
+    """One CSV row per frame from the report columns; with ``paths`` (the drives as given),
+    a last column ``drive_path``: the path of the row's ``drive``."""
     import csv
     import io
 
     if not columns:
         return ""
     names = list(columns)
+    values = [columns[n].tolist() for n in names]
+    if paths is not None and "drive" in columns:
+        names.append("drive_path")
+        values.append([paths[d] for d in values[names.index("drive")]])
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(names)
-    writer.writerows(zip(*(columns[n].tolist() for n in names), strict=True))
+    writer.writerows(zip(*values, strict=True))
     return buf.getvalue()
