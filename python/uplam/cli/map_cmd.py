@@ -296,9 +296,9 @@ def map_command(
         str | None,
         typer.Option(
             "--drives-from",
-            help="Read more drive paths from this file (one per line, '#' comments; "
-            "relative paths relative to the file's folder; '-': standard input), after the "
-            "positional ones.",
+            help="Read more drive paths from this file (one per line; lines starting with '#' "
+            "are skipped; relative paths relative to the file's folder; '-': standard input), "
+            "after the positional ones.",
         ),
     ] = None,
     skip_bad_drives: Annotated[

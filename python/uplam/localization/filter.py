@@ -441,7 +441,8 @@ class ParticleFilter:
         )
 
     def _by_rank(self) -> WindowedGlobalMap | None:
-        """The map when it finds informative cells by rank (a tile store), else None."""
+        """The map when it finds informative cells by rank (a tile store, a sparse map), else
+        None."""
         m = self.global_map
         return m if isinstance(m, WindowedGlobalMap) and m.centers_by_rank else None
 
@@ -467,8 +468,8 @@ class ParticleFilter:
 
         Draws a rank among the N informative cells (sorted by (iy, ix)) per pose, then a
         position uniform in its cell and a yaw: the map lists the centers of the drawn ranks
-        (a dense or sparse map from its list of all cells, kept by the filter; a tile store
-        from its census of observed cells per tile row)."""
+        (a dense map from its list of all cells, kept by the filter; a sparse map from its
+        sorted cell keys; a tile store from its census of observed cells per tile row)."""
         count = self._num_informative()
         if count == 0:
             raise ValueError("the global map has no informative cell to place particles on")
