@@ -445,3 +445,58 @@ def test_write_drive_refuses_perception_of_other_classes(written, tmp_path):
     # without perception the channels are not checked (no perception file is written)
     plain = write_drive(ds, tmp_path / "plain", perception=False, taxonomy=_taxonomy(9))
     assert FolderDataset(plain).taxonomy == _taxonomy(9)
+
+
+class _StrayClassIds:
+    """``base`` with label class id 7 in frame 1's labels (``labels=True``) or in the ground
+    truth map (``labels=False``): ids that the paper's 4 classes do not have."""
+
+    def __init__(self, base, labels):
+        self.base, self.in_labels = base, labels
+        self.calibration = base.calibration
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        return self.base[i]
+
+    @property
+    def gt_poses(self):
+        return self.base.gt_poses
+
+    @property
+    def gt_map(self):
+        from dataclasses import replace
+
+        truth = self.base.gt_map
+        if self.in_labels:
+            return truth
+        classes = truth.classes.copy()
+        classes.flat[0] = 7
+        return replace(truth, classes=classes)
+
+    def labels(self, index, camera):
+        classes, instances = self.base.labels(index, camera)
+        if self.in_labels and index == 1:
+            classes = classes.copy()
+            classes[0, 0] = 7
+        return classes, instances
+
+
+def test_write_drive_refuses_label_and_ground_truth_ids_beyond_the_taxonomy(written, tmp_path):
+    ds = FolderDataset(written)
+    assert ds.gt_map is not None
+    with pytest.raises(
+        ValueError, match=r"frame 1, camera 'front': labels: class id 7.* 4 classes"
+    ):
+        write_drive(_StrayClassIds(ds, labels=True), tmp_path / "a")
+    assert not (tmp_path / "a" / "meta.json").exists()
+    with pytest.raises(ValueError, match=r"ground truth map: class id 7.* 4 classes"):
+        write_drive(_StrayClassIds(ds, labels=False), tmp_path / "b")
+    assert not (tmp_path / "b" / "meta.json").exists()
+    # the same ids are classes of a larger taxonomy
+    wide = write_drive(
+        _StrayClassIds(ds, labels=True), tmp_path / "c", perception=False, taxonomy=_taxonomy(9)
+    )
+    assert FolderDataset(wide).labels(1, "front")[0][0, 0] == 7

@@ -289,6 +289,19 @@ def drive_taxonomy(dataset: Dataset, taxonomy: ClassTaxonomy | None = None) -> C
     return own if isinstance(own, ClassTaxonomy) else PAPER_TAXONOMY
 
 
+def check_class_ids(classes: np.ndarray, taxonomy: ClassTaxonomy, what: str) -> None:
+    """Raise ValueError naming ``what`` when ``classes`` holds an id that is neither a class of
+    ``taxonomy`` nor ``VOID_ID``: the drive would declare classes its labels do not use."""
+    k = taxonomy.num_classes
+    arr = np.asarray(classes)
+    stray = arr[(arr >= k) & (arr != VOID_ID)]
+    if stray.size:
+        raise ValueError(
+            f"{what}: class id {int(stray.min())}, the taxonomy written to meta.json has {k} "
+            f"classes (ids 0..{k - 1}, {VOID_ID} = void); pass taxonomy= with the labels' classes"
+        )
+
+
 def check_frame_perception(frame: Frame, taxonomy: ClassTaxonomy) -> None:
     """Raise ValueError naming the frame and camera when one of the frame's perception images
     has another number of class channels than ``taxonomy`` has classes: meta.json would
@@ -362,6 +375,8 @@ def write_frames(
                 if label_fn is not None
                 else None
             )
+            for cam, (classes, _) in (lab or {}).items():
+                check_class_ids(classes, tax, f"frame {frame.index}, camera {cam!r}: labels")
             out.labels |= bool(lab)
             out.images |= bool(frame.images)
             out.perception |= perception and bool(frame.perception)
@@ -412,6 +427,7 @@ def finish_drive(
         )
     truth = gt_map(dataset)
     if truth is not None:
+        check_class_ids(truth.classes, drive_taxonomy(dataset, taxonomy), "ground truth map")
         write_ground_truth(folder, truth)
     write_meta(
         folder,
@@ -454,7 +470,8 @@ def write_drive(
     has one (a :class:`FolderDataset` keeps its meta.json's classes), else the paper's four.
     With ``perception``, a frame whose perception has another number of channels is refused
     (ValueError naming the frame and camera): the first frame is checked before anything is
-    written or an existing drive is replaced.
+    written or an existing drive is replaced. Label images and the ground-truth map whose
+    class ids are neither classes of the taxonomy nor void are refused too, before meta.json.
     """
     tax = drive_taxonomy(dataset, taxonomy)
     first: dict[int, Frame] = {}
