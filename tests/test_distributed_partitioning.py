@@ -510,7 +510,7 @@ def test_the_same_drive_through_another_path_is_refused(tmp_path):
     linked.mkdir()
     for f in a.iterdir():
         os.link(f, linked / f.name)
-    # a real copy cannot be told apart (documented)
+    # a copy of meta.json alone is not recognised (see below for a drive folder's recording)
     copy = make_drive(tmp_path, "copy")
     (copy / "meta.json").write_text("{}")
     (tmp_path / "alias").symlink_to(a)
@@ -528,6 +528,14 @@ def test_the_same_drive_through_another_path_is_refused(tmp_path):
         build_map([spec(a), spec(linked)], cfg)
     # disjoint frame ranges of the same drive through either path are fine, and so is a copy
     assert build_map([spec(a, 0, 3), spec(linked, 3)], cfg).counters["frames"] == 6
+    assert build_map([spec(a), spec(copy)], cfg).counters["frames"] == 12
+    # a copy of a drive folder's recording (meta.json and timestamps.txt alike) is the same
+    # drive; other timestamps make another recording
+    for folder in (a, copy):
+        (folder / "timestamps.txt").write_text("0.0\n0.1\n")
+    with pytest.raises(ValueError, match=f"the same drive as {a}"):
+        build_map([spec(a), spec(copy)], cfg)
+    (copy / "timestamps.txt").write_text("5.0\n5.1\n")
     assert build_map([spec(a), spec(copy)], cfg).counters["frames"] == 12
 
 

@@ -27,6 +27,7 @@ single-process build does.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import time
@@ -281,17 +282,39 @@ def _all_failed(skipped: Sequence[SkippedDrive]) -> str:
     )
 
 
-def _identities(path: str) -> list[tuple[int, int]]:
-    """(st_dev, st_ino) of a drive's path and, for a folder, of its ``meta.json``: the same
-    drive reached through another path (a bind mount, a hard-linked file or a copy made with
-    hard links) has the same ones. A copy of the files cannot be told apart cheaply."""
-    out = []
+# files that together say which recording a drive folder holds: an uplam drive's meta.json
+# (calibration, frame count, source) and timestamps; a KITTI raw drive's scan and oxts times
+_RECORDING_FILES = (
+    ("meta.json", "timestamps.txt"),
+    ("velodyne_points/timestamps.txt", "oxts/timestamps.txt"),
+)
+
+
+def _identities(path: str) -> list[object]:
+    """Keys that name a drive beside its resolved path: (st_dev, st_ino) of the path and, for
+    a folder, of its ``meta.json`` (the same drive through a bind mount, or a folder of hard
+    links to another's files), and a digest of the files that say which recording it holds
+    (a copy of an uplam drive or of a KITTI raw drive: the same calibration and timestamps)."""
+    out: list[object] = []
     for p in (path, os.path.join(path, "meta.json")):
         try:
             st = os.stat(p)
         except OSError:
             continue
         out.append((st.st_dev, st.st_ino))
+    for names in _RECORDING_FILES:
+        files = [os.path.join(path, n) for n in names]
+        if not all(os.path.isfile(f) for f in files):
+            continue
+        digest = hashlib.sha256()
+        try:
+            for f in files:
+                with open(f, "rb") as fh:
+                    digest.update(hashlib.sha256(fh.read()).digest())
+        except OSError:
+            continue
+        out.append(("recording", names, digest.hexdigest()))
+        break
     return out
 
 
