@@ -25,7 +25,7 @@ use super::fastmath::{floor_to_i64, floor_to_i64_small, SMALL_FLOOR_LIMIT};
 use super::panoptic::{FrameInput, GridParams, IntegrateStats};
 use super::quantize::{quantize_batch, MAX_CELL_COUNT};
 use super::record::{replaces, Fixed, Layout, RecordShape};
-use super::tile::Tile;
+use super::tile::{InstancesMut, Records, Tile};
 use rayon::prelude::*;
 
 /// Marks a point that updates no cell (non-finite or out-of-range values).
@@ -505,7 +505,7 @@ pub(super) fn integrate_tile(
 /// Find (or create) the record of point `j` of `batch` and prefetch it.
 #[inline(always)]
 fn resolve<S: RecordShape>(
-    tile: &mut Tile,
+    tile: &mut Records,
     shape: S,
     batch: &mut Batch,
     j: usize,
@@ -555,8 +555,10 @@ fn contributions(batch: &mut Batch, k: usize, frame: &Frame<'_, '_>) {
 
 /// Point `j` of `batch` updates its record.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn update<S: RecordShape>(
-    tile: &mut Tile,
+    tile: &mut Records,
+    instances: &mut InstancesMut<'_>,
     shape: S,
     batch: &Batch,
     j: usize,
@@ -607,7 +609,7 @@ fn update<S: RecordShape>(
     if let Some(inst) = frame.input.instances {
         let i = batch.idx[j] as usize;
         if inst[i] > 0 {
-            tile.add_instance(frame.locals[i] as usize, inst[i]);
+            instances.add(frame.locals[i] as usize, inst[i]);
         }
     }
     stats.integrated += 1;
@@ -644,6 +646,9 @@ fn integrate_tile_with<S: RecordShape>(
     frame: &Frame<'_, '_>,
     scratch: &mut TileScratch,
 ) -> IntegrateStats {
+    // copy-on-write, once per tile: records still shared with a clone are copied here, the
+    // instance list on the frame's first landmark id in the tile (if any)
+    let (tile, mut instances) = tile.parts_mut();
     let k = shape.k();
     let mut stats = IntegrateStats::default();
     let mut points = TilePoints::new(runs);
@@ -664,7 +669,16 @@ fn integrate_tile_with<S: RecordShape>(
             if j < next.len {
                 resolve(tile, shape, next, j, frame, &mut stats);
             }
-            update(tile, shape, cur, j, frame, old_alpha, &mut stats);
+            update(
+                tile,
+                &mut instances,
+                shape,
+                cur,
+                j,
+                frame,
+                old_alpha,
+                &mut stats,
+            );
         }
         contributions(next, k, frame);
         std::mem::swap(cur, next);

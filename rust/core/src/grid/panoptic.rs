@@ -15,8 +15,6 @@
 //! any cell changes. Bad values inside the arrays (non-finite coordinates, alpha < 1,
 //! non-finite log-odds) only skip their point, which is counted as invalid.
 
-use std::sync::Arc;
-
 use nalgebra::IsometryMatrix3;
 use rayon::prelude::*;
 
@@ -167,15 +165,18 @@ pub struct RawCells {
 
 /// The grid.
 ///
-/// Tiles are copy-on-write: cloning a grid clones a reference to each tile (O(tiles), no
-/// cell is copied), and a tile is copied only when one of the grids holding it changes it
-/// ([`Arc::make_mut`], once per changed tile per call). A clone therefore costs memory in
-/// proportion to the tiles written after it, not to the whole map.
+/// Tiles are copy-on-write, in two parts: a tile's records and its instance list each sit
+/// behind their own reference. Cloning a grid clones two references per tile (O(tiles), no
+/// cell is copied), and a part is copied only when one of the grids holding it changes it
+/// ([`std::sync::Arc::make_mut`], once per changed part per tile per call). A clone
+/// therefore costs memory in proportion to the tiles written after it, not to the whole
+/// map, and renaming landmark ids copies only the instance lists that change, not the
+/// records.
 #[derive(Clone, Debug)]
 pub struct PanopticGrid {
     params: GridParams,
     layout: Layout,
-    tiles: Vec<Arc<Tile>>,
+    tiles: Vec<Tile>,
     /// Sum of `Tile::len` over `tiles`, kept by every path that adds cells.
     num_cells: usize,
     tile_lookup: FxHashMap<(i64, i64), u32>,
@@ -214,14 +215,25 @@ impl PanopticGrid {
         self.tiles.len()
     }
 
-    /// Tiles that are the same allocation in both grids, at the same index (copy-on-write
-    /// tests).
+    /// Tiles whose records and instance list are both the same allocations in both grids,
+    /// at the same index (copy-on-write tests).
     #[cfg(test)]
     pub(super) fn tiles_shared_with(&self, other: &PanopticGrid) -> usize {
         self.tiles
             .iter()
             .zip(&other.tiles)
-            .filter(|(a, b)| Arc::ptr_eq(a, b))
+            .filter(|(a, b)| a.shares(b) == (true, true))
+            .count()
+    }
+
+    /// Tiles whose records are the same allocation in both grids, at the same index, their
+    /// instance lists shared or not (copy-on-write tests).
+    #[cfg(test)]
+    pub(super) fn records_shared_with(&self, other: &PanopticGrid) -> usize {
+        self.tiles
+            .iter()
+            .zip(&other.tiles)
+            .filter(|(a, b)| a.shares(b).0)
             .count()
     }
 
@@ -240,17 +252,15 @@ impl PanopticGrid {
     /// the tile hash map and the timestamp table. Hash maps count `capacity * (entry + 1)`,
     /// the control byte per bucket of the SwissTable layout.
     ///
-    /// A tile shared with another grid (a clone not yet written to, see [`PanopticGrid`]) is
-    /// counted in full in every grid that holds it, so this is the memory the grid would own
-    /// alone; the sum over grids that share tiles exceeds what the process allocated.
+    /// A tile's part (records or instance list) shared with another grid (a clone not yet
+    /// written to, see [`PanopticGrid`]) is counted in full in every grid that holds it, so
+    /// this is the memory the grid would own alone; the sum over grids that share parts
+    /// exceeds what the process allocated.
     pub fn memory_bytes(&self) -> usize {
         let tiles: usize = self.tiles.iter().map(|t| t.heap_bytes(&self.layout)).sum();
-        // a tile lives in its own allocation beside the Arc's two reference counts
-        let per_tile = std::mem::size_of::<Tile>() + 2 * std::mem::size_of::<usize>();
         std::mem::size_of::<Self>()
             + tiles
-            + self.tiles.len() * per_tile
-            + self.tiles.capacity() * std::mem::size_of::<Arc<Tile>>()
+            + self.tiles.capacity() * std::mem::size_of::<Tile>()
             + self.tile_lookup.capacity() * (std::mem::size_of::<((i64, i64), u32)>() + 1)
             + self.timestamps.capacity() * 8
             + self.timestamp_lookup.capacity() * (std::mem::size_of::<(u64, u32)>() + 1)
@@ -279,7 +289,7 @@ impl PanopticGrid {
         let next = self.tiles.len() as u32;
         let idx = *self.tile_lookup.entry((tx, ty)).or_insert(next);
         if idx == next {
-            self.tiles.push(Arc::new(Tile::new(tx, ty, cells)));
+            self.tiles.push(Tile::new(tx, ty, cells));
         }
         idx as usize
     }
@@ -393,7 +403,7 @@ impl PanopticGrid {
         let order = &order;
         let offsets = &offsets;
         let indices: Vec<usize> = frame_tiles.iter().map(|&(ti, _)| ti).collect();
-        let mut work: Vec<(&mut Arc<Tile>, &[PointRun])> = disjoint_mut(&mut self.tiles, &indices)
+        let mut work: Vec<(&mut Tile, &[PointRun])> = disjoint_mut(&mut self.tiles, &indices)
             .into_iter()
             .zip(&frame_tiles)
             .map(|(tile, &(_, g))| (tile, &order[offsets[g]..offsets[g + 1]]))
@@ -407,8 +417,7 @@ impl PanopticGrid {
             .map_init(
                 || TileScratch::new(layout.k),
                 |scratch, (tile, runs)| {
-                    // copy-on-write, once per tile: a tile still shared with a clone is copied
-                    let tile = Arc::make_mut(tile);
+                    // copy-on-write, once per tile and part (see integrate_tile)
                     let before = tile.len();
                     let stats = integrate_tile(tile, &layout, runs, &frame, scratch);
                     (stats, tile.len() - before)
@@ -493,16 +502,15 @@ impl PanopticGrid {
         let timestamps = &self.timestamps;
         let ts_map = &ts_map;
         let remap = &remap;
-        let work: Vec<(&mut Arc<Tile>, &Tile)> = disjoint_mut(&mut self.tiles, &indices)
+        let work: Vec<(&mut Tile, &Tile)> = disjoint_mut(&mut self.tiles, &indices)
             .into_iter()
             .zip(&pairs)
-            .map(|(dst, &(_, si))| (dst, &*other.tiles[si]))
+            .map(|(dst, &(_, si))| (dst, &other.tiles[si]))
             .collect();
         let added: usize = work
             .into_par_iter()
             .map(|(dst, src)| {
-                // copy-on-write, once per tile
-                let dst = Arc::make_mut(dst);
+                // copy-on-write, once per tile and part (see merge_tile)
                 let before = dst.len();
                 merge_tile(dst, src, &layout, ts_map, timestamps, remap);
                 dst.len() - before
@@ -517,8 +525,8 @@ impl PanopticGrid {
     /// one id, so renaming several ids to one never needs a choice. Fails without changing
     /// the grid when `remap` is malformed.
     ///
-    /// Only tiles that hold a renamed id are written, so on a clone (copy-on-write) this
-    /// copies the tiles with landmarks that change, not the map.
+    /// Only the instance lists of tiles that hold a renamed id are written, so on a clone
+    /// (copy-on-write) this copies those lists, and neither the tiles' records nor the map.
     pub fn remap_instances(&mut self, remap: &[(i32, i32)]) -> Result<()> {
         let remap = sorted_remap(remap)?;
         if remap.is_empty() {
@@ -526,13 +534,13 @@ impl PanopticGrid {
         }
         let remap = &remap;
         self.tiles.par_iter_mut().for_each(|tile| {
-            // read first: a tile whose ids all stay is neither written nor copied
+            // read first: a list whose ids all stay is neither written nor copied
             let changes = tile
                 .instances()
                 .iter()
                 .any(|&(_, id)| remap_id(remap, id) != id);
             if changes {
-                Arc::make_mut(tile).rename_instances(|id| remap_id(remap, id));
+                tile.instances_mut().rename(|id| remap_id(remap, id));
             }
         });
         Ok(())
@@ -880,8 +888,9 @@ impl PanopticGrid {
             let ti = grid.tile_index_or_insert(ix.div_euclid(t), iy.div_euclid(t));
             let local = (iy.rem_euclid(t) * t + ix.rem_euclid(t)) as usize;
             // the grid is new, so no tile is shared and this never copies
-            let tile = Arc::make_mut(&mut grid.tiles[ti]);
-            let (slot, new) = tile.slot_or_insert(layout, local);
+            let tile = &mut grid.tiles[ti];
+            let records = tile.records_mut();
+            let (slot, new) = records.slot_or_insert(layout, local);
             if !new {
                 return Err(CoreError::invalid(
                     "ix",
@@ -889,14 +898,16 @@ impl PanopticGrid {
                 ));
             }
             grid.num_cells += 1;
-            let rec = tile.record_mut(layout, slot);
+            let rec = records.record_mut(layout, slot);
             for c in 0..k {
                 layout.add_evidence(rec, c, raw.evidence[i * k + c]);
                 layout.add_log_odds(rec, c, raw.log_odds[i * k + c]);
                 layout.set_latest_alpha(rec, c, raw.latest_alpha[i * k + c]);
             }
             layout.set_meta(rec, raw.counts[i], ts);
-            tile.add_instance(local, raw.instances[i]);
+            if raw.instances[i] > 0 {
+                tile.instances_mut().add(local, raw.instances[i]);
+            }
         }
         Ok(grid)
     }
@@ -952,7 +963,9 @@ fn remap_id(remap: &[(i32, i32)], id: i32) -> i32 {
     }
 }
 
-/// Add the cells of `src` (another grid's tile at the same place) into `dst`.
+/// Add the cells of `src` (another grid's tile at the same place) into `dst`: its records
+/// are opened for writing (copied if shared) once, its instance list only when `src` has
+/// landmark ids.
 fn merge_tile(
     dst: &mut Tile,
     src: &Tile,
@@ -964,11 +977,12 @@ fn merge_tile(
     let k = layout.k;
     let mut a_src = vec![0.0f32; k];
     let mut a_dst = vec![0.0f32; k];
+    let records = dst.records_mut();
     for (local, s) in src.cells() {
         let srec = src.record(layout, s);
         let src_ts_index = ts_map[layout.latest_index(srec) as usize];
-        let (d, new) = dst.slot_or_insert(layout, local);
-        let drec = dst.record_mut(layout, d);
+        let (d, new) = records.slot_or_insert(layout, local);
+        let drec = records.record_mut(layout, d);
         if new {
             drec.copy_from_slice(srec);
             layout.set_meta(drec, layout.count(srec), src_ts_index);
@@ -999,8 +1013,11 @@ fn merge_tile(
             layout.set_meta(drec, count, dst_ts_index);
         }
     }
-    for &(local, id) in src.instances() {
-        dst.add_instance(local as usize, remap_id(remap, id));
+    if !src.instances().is_empty() {
+        let instances = dst.instances_mut();
+        for &(local, id) in src.instances() {
+            instances.add(local as usize, remap_id(remap, id));
+        }
     }
 }
 

@@ -775,7 +775,37 @@ fn remap_copies_only_the_tiles_it_renames() {
     c.remap_instances(&[(4, 1), (2, 3)]).unwrap();
     assert_eq!(c.tiles_shared_with(&g), 4);
     assert_eq!(c.raw().instances, vec![0, 1, 0, 3, 0, 0]);
+    // the records of every tile are still shared: only instance lists were copied
+    assert_eq!(c.records_shared_with(&g), 6);
     assert_count(&c);
+}
+
+#[test]
+fn remap_on_a_clone_copies_instance_lists_not_records() {
+    let a = row_of_tiles(&[3, 0, 8, 3]);
+    let before = (a.raw(), a.memory_bytes());
+    let mut b = a.clone();
+    b.remap_instances(&[(3, 1), (8, 2)]).unwrap();
+    // every tile's records are the same allocation in both grids ...
+    assert_eq!(b.records_shared_with(&a), 4);
+    // ... while the three renamed lists are the clone's own
+    assert_eq!(b.tiles_shared_with(&a), 1);
+    assert_eq!(b.raw().instances, vec![1, 0, 2, 1]);
+    // the original is unchanged, ids and records alike
+    assert_eq!((a.raw(), a.memory_bytes()), before);
+    // the clone's records equal the original's, cell for cell
+    let (ra, rb) = (a.raw(), b.raw());
+    assert_eq!(
+        (ra.counts, ra.evidence, ra.log_odds, ra.latest_alpha),
+        (rb.counts, rb.evidence, rb.log_odds, rb.latest_alpha)
+    );
+    // integrating into a renamed tile then copies its records, not the original's ids
+    let mut f = one_point_frame([0.3, 0.1, 0.0], &[2.0, 1.0], 50.0);
+    f.instances = vec![0];
+    b.integrate(&f.input()).unwrap();
+    assert_eq!(b.records_shared_with(&a), 3);
+    assert_eq!(a.raw(), before.0);
+    assert_count(&b);
 }
 
 #[test]

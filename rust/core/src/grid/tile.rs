@@ -3,6 +3,11 @@
 //! Only observed cells own a record, so memory follows the observed cells: a tile costs a
 //! fixed index of `T^2` slots (2 bytes each for `T <= 255`, else 4) plus one record per
 //! observed cell, allocated in pages of [`PAGE_RECORDS`] records (no reallocation, no copy).
+//!
+//! The records and the tile's landmark ids ([`Instances`]) are two copy-on-write parts
+//! ([`Tile`]), so a clone that only renames ids copies the small list, not the records.
+
+use std::sync::Arc;
 
 use super::record::{Layout, RecordShape};
 
@@ -57,27 +62,20 @@ impl SlotIndex {
     }
 }
 
+/// The records of a tile's observed cells: slot index and record pages.
 #[derive(Clone, Debug)]
-pub struct Tile {
-    /// Tile coordinates: cells `tx * T .. (tx + 1) * T` in x, likewise in y.
-    pub tx: i64,
-    pub ty: i64,
+pub struct Records {
     index: SlotIndex,
     pages: Vec<Box<[u64]>>,
     len: usize,
-    /// (local cell, landmark id > 0), sorted by local cell.
-    instances: Vec<(u32, i32)>,
 }
 
-impl Tile {
-    pub fn new(tx: i64, ty: i64, cells: usize) -> Self {
-        Tile {
-            tx,
-            ty,
+impl Records {
+    fn new(cells: usize) -> Self {
+        Records {
             index: SlotIndex::new(cells),
             pages: Vec::new(),
             len: 0,
-            instances: Vec::new(),
         }
     }
 
@@ -130,48 +128,168 @@ impl Tile {
         (0..self.index.len()).filter_map(move |local| self.slot(local).map(|s| (local, s)))
     }
 
+    /// Bytes on the heap: index and record pages (not the allocation of `self`).
+    fn heap_bytes(&self, layout: &Layout) -> usize {
+        self.index.bytes()
+            + self.pages.len() * PAGE_RECORDS * layout.words * 8
+            + self.pages.capacity() * std::mem::size_of::<Box<[u64]>>()
+    }
+}
+
+/// A tile's landmark ids: (local cell, landmark id > 0), sorted by local cell.
+#[derive(Clone, Debug, Default)]
+pub struct Instances(Vec<(u32, i32)>);
+
+impl Instances {
     /// The landmark id of a cell (0 = none).
-    pub fn instance(&self, local: usize) -> i32 {
-        match self
-            .instances
-            .binary_search_by_key(&(local as u32), |e| e.0)
-        {
-            Ok(i) => self.instances[i].1,
+    pub fn get(&self, local: usize) -> i32 {
+        match self.0.binary_search_by_key(&(local as u32), |e| e.0) {
+            Ok(i) => self.0[i].1,
             Err(_) => 0,
         }
     }
 
     /// Keep the smallest positive landmark id seen in a cell.
-    pub fn add_instance(&mut self, local: usize, id: i32) {
+    #[inline]
+    pub fn add(&mut self, local: usize, id: i32) {
         if id <= 0 {
             return;
         }
-        match self
-            .instances
-            .binary_search_by_key(&(local as u32), |e| e.0)
-        {
-            Ok(i) => self.instances[i].1 = self.instances[i].1.min(id),
-            Err(i) => self.instances.insert(i, (local as u32, id)),
+        match self.0.binary_search_by_key(&(local as u32), |e| e.0) {
+            Ok(i) => self.0[i].1 = self.0[i].1.min(id),
+            Err(i) => self.0.insert(i, (local as u32, id)),
         }
     }
 
     /// Replace every stored landmark id by `rename(id)` (the cells stay sorted).
-    pub fn rename_instances(&mut self, rename: impl Fn(i32) -> i32) {
-        for entry in &mut self.instances {
+    pub fn rename(&mut self, rename: impl Fn(i32) -> i32) {
+        for entry in &mut self.0 {
             entry.1 = rename(entry.1);
         }
     }
+}
 
-    pub fn instances(&self) -> &[(u32, i32)] {
-        &self.instances
+/// A tile's instance list opened for writing on its first write only: a tile that a
+/// frame gives no landmark id keeps sharing its list, and the uniqueness check of
+/// [`Arc::make_mut`] runs once per tile per call, not once per point.
+pub struct InstancesMut<'a> {
+    shared: Option<&'a mut Arc<Instances>>,
+    own: Option<&'a mut Instances>,
+}
+
+impl InstancesMut<'_> {
+    /// [`Instances::add`], copying a shared list first (once).
+    #[inline]
+    pub fn add(&mut self, local: usize, id: i32) {
+        if id <= 0 {
+            return;
+        }
+        if self.own.is_none() {
+            self.own = self.shared.take().map(Arc::make_mut);
+        }
+        if let Some(list) = self.own.as_deref_mut() {
+            list.add(local, id);
+        }
+    }
+}
+
+/// One tile: its records and its instance list, each behind its own reference.
+///
+/// Both parts are copy-on-write ([`Arc::make_mut`] on write): cloning a tile clones two
+/// references, and a part is copied only when one of the tiles holding it writes it. So
+/// renaming landmark ids on a shared tile copies its instance list, not its record pages.
+#[derive(Clone, Debug)]
+pub struct Tile {
+    /// Tile coordinates: cells `tx * T .. (tx + 1) * T` in x, likewise in y.
+    pub tx: i64,
+    pub ty: i64,
+    records: Arc<Records>,
+    instances: Arc<Instances>,
+}
+
+impl Tile {
+    pub fn new(tx: i64, ty: i64, cells: usize) -> Self {
+        Tile {
+            tx,
+            ty,
+            records: Arc::new(Records::new(cells)),
+            instances: Arc::new(Instances::default()),
+        }
     }
 
-    /// Bytes this tile owns on the heap (index, record pages, instance list).
+    /// The records for writing, copied first if another tile shares them.
+    pub fn records_mut(&mut self) -> &mut Records {
+        Arc::make_mut(&mut self.records)
+    }
+
+    /// The instance list for writing, copied first if another tile shares it.
+    pub fn instances_mut(&mut self) -> &mut Instances {
+        Arc::make_mut(&mut self.instances)
+    }
+
+    /// The records for writing (copied now if shared) and the instance list, copied on its
+    /// first write if shared.
+    pub fn parts_mut(&mut self) -> (&mut Records, InstancesMut<'_>) {
+        (
+            Arc::make_mut(&mut self.records),
+            InstancesMut {
+                shared: Some(&mut self.instances),
+                own: None,
+            },
+        )
+    }
+
+    /// Whether both tiles hold the same records / the same instance list (copy-on-write
+    /// tests).
+    #[cfg(test)]
+    pub fn shares(&self, other: &Tile) -> (bool, bool) {
+        (
+            Arc::ptr_eq(&self.records, &other.records),
+            Arc::ptr_eq(&self.instances, &other.instances),
+        )
+    }
+
+    /// Number of observed cells (records).
+    pub fn len(&self) -> usize {
+        self.records.len()
+    }
+
+    #[inline]
+    pub fn slot(&self, local: usize) -> Option<usize> {
+        self.records.slot(local)
+    }
+
+    #[inline(always)]
+    pub fn record<S: RecordShape>(&self, shape: S, slot: usize) -> &[u64] {
+        self.records.record(shape, slot)
+    }
+
+    /// Observed cells in increasing local order: (local, slot).
+    pub fn cells(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        self.records.cells()
+    }
+
+    /// The landmark id of a cell (0 = none).
+    pub fn instance(&self, local: usize) -> i32 {
+        self.instances.get(local)
+    }
+
+    /// (local cell, landmark id > 0), sorted by local cell.
+    pub fn instances(&self) -> &[(u32, i32)] {
+        &self.instances.0
+    }
+
+    /// Bytes of the tile's two heap parts: each part's allocation (beside its `Arc`'s two
+    /// reference counts) and what it owns (index, record pages, instance list). A part
+    /// shared with another tile is counted in full by each.
     pub fn heap_bytes(&self, layout: &Layout) -> usize {
-        self.index.bytes()
-            + self.pages.len() * PAGE_RECORDS * layout.words * 8
-            + self.pages.capacity() * std::mem::size_of::<Box<[u64]>>()
-            + self.instances.capacity() * std::mem::size_of::<(u32, i32)>()
+        let counts = 2 * std::mem::size_of::<usize>();
+        std::mem::size_of::<Records>()
+            + counts
+            + self.records.heap_bytes(layout)
+            + std::mem::size_of::<Instances>()
+            + counts
+            + self.instances.0.capacity() * std::mem::size_of::<(u32, i32)>()
     }
 }
 
@@ -183,7 +301,7 @@ mod tests {
     fn slots_are_dense_and_stable() {
         let layout = Layout::new(4);
         for cells in [64usize, 70_000] {
-            let mut t = Tile::new(0, 0, cells);
+            let mut t = Records::new(cells);
             let locals = [5usize, 3, cells - 1, 5, 0];
             let mut seen = vec![];
             for &l in &locals {
@@ -202,7 +320,7 @@ mod tests {
     #[test]
     fn pages_grow_without_moving_records() {
         let layout = Layout::new(3);
-        let mut t = Tile::new(0, 0, 4096);
+        let mut t = Records::new(4096);
         for l in 0..200 {
             let (s, _) = t.slot_or_insert(layout, l);
             t.record_mut(layout, s)[0] = l as u64;
@@ -215,12 +333,49 @@ mod tests {
 
     #[test]
     fn instance_keeps_smallest_id() {
-        let mut t = Tile::new(0, 0, 16);
-        t.add_instance(3, 7);
-        t.add_instance(3, 4);
-        t.add_instance(3, 9);
-        t.add_instance(1, 2);
-        t.add_instance(2, 0);
-        assert_eq!((t.instance(3), t.instance(1), t.instance(2)), (4, 2, 0));
+        let mut t = Instances::default();
+        t.add(3, 7);
+        t.add(3, 4);
+        t.add(3, 9);
+        t.add(1, 2);
+        t.add(2, 0);
+        assert_eq!((t.get(3), t.get(1), t.get(2)), (4, 2, 0));
+    }
+
+    #[test]
+    fn clone_shares_both_parts_until_each_is_written() {
+        let layout = Layout::new(2);
+        let mut a = Tile::new(0, 0, 16);
+        {
+            let (records, mut instances) = a.parts_mut();
+            let (s, _) = records.slot_or_insert(layout, 3);
+            records.record_mut(layout, s)[0] = 9;
+            instances.add(3, 5);
+        }
+        let mut b = a.clone();
+        assert_eq!(b.shares(&a), (true, true));
+        // renaming copies the list only
+        b.instances_mut().rename(|id| id + 1);
+        assert_eq!(b.shares(&a), (true, false));
+        assert_eq!((a.instance(3), b.instance(3)), (5, 6));
+        // records written, no landmark id given: the list is not opened
+        let mut c = a.clone();
+        {
+            let (records, mut instances) = c.parts_mut();
+            records.slot_or_insert(layout, 4);
+            instances.add(4, 0);
+        }
+        assert_eq!(c.shares(&a), (false, true));
+        assert_eq!((a.len(), c.len()), (1, 2));
+        // the first id copies the shared list, later ones write the copy
+        {
+            let (_, mut instances) = c.parts_mut();
+            instances.add(4, 7);
+            instances.add(3, 2);
+        }
+        assert_eq!(c.shares(&a), (false, false));
+        assert_eq!(c.instances(), &[(3, 2), (4, 7)]);
+        assert_eq!(a.instances(), &[(3, 5)]);
+        assert_eq!(a.record(layout, 0)[0], 9);
     }
 }
