@@ -195,7 +195,8 @@ def test_a_tilde_in_drive_paths_of_several_drives(
     home = tmp_path / "home"
     home.mkdir()
     shutil.copytree(drive, home / "d1")
-    shutil.copytree(drive, home / "d2")
+    # another recording: a copy of the same drive would be refused as that drive twice
+    write_drive(SyntheticDrive(small_config(seed=3, frames=3)), home / "d2")
     monkeypatch.setenv("HOME", str(home))
     result = CliRunner().invoke(
         app, ["map", "~/d1", "~/d2", "--out", "~/both", "--no-progress"], catch_exceptions=False

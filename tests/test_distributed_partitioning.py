@@ -529,12 +529,18 @@ def test_the_same_drive_through_another_path_is_refused(tmp_path):
     # disjoint frame ranges of the same drive through either path are fine, and so is a copy
     assert build_map([spec(a, 0, 3), spec(linked, 3)], cfg).counters["frames"] == 6
     assert build_map([spec(a), spec(copy)], cfg).counters["frames"] == 12
-    # a copy of a drive folder's recording (meta.json and timestamps.txt alike) is the same
-    # drive; other timestamps make another recording
+    # a copy of a drive folder's recording (meta.json, timestamps.txt and the first scan
+    # alike) is the same drive; another first scan (or other timestamps) is another recording
     for folder in (a, copy):
         (folder / "timestamps.txt").write_text("0.0\n0.1\n")
+        (folder / "lidar").mkdir()
+        (folder / "lidar" / "000000.bin").write_bytes(bytes(range(64)))
+        (folder / "lidar" / "000001.bin").write_bytes(b"other")
     with pytest.raises(ValueError, match=f"the same drive as {a}"):
         build_map([spec(a), spec(copy)], cfg)
+    (copy / "lidar" / "000000.bin").write_bytes(bytes(range(1, 65)))
+    assert build_map([spec(a), spec(copy)], cfg).counters["frames"] == 12
+    (copy / "lidar" / "000000.bin").write_bytes(bytes(range(64)))
     (copy / "timestamps.txt").write_text("5.0\n5.1\n")
     assert build_map([spec(a), spec(copy)], cfg).counters["frames"] == 12
 

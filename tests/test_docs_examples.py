@@ -85,10 +85,10 @@ class Example:
 # ---- preludes: the names a block takes from its context ---------------------------------
 
 
-def _drive(frames: int = 12) -> Any:
+def _drive(frames: int = 12, seed: int = 0) -> Any:
     from uplam.simulation import SyntheticDrive
 
-    return SyntheticDrive(small_config(seed=0, frames=frames))
+    return SyntheticDrive(small_config(seed=seed, frames=frames))
 
 
 def _built_map(dataset: Any) -> Any:
@@ -202,8 +202,9 @@ def _my_network(ns: Namespace, cwd: Path) -> None:
 def _scaling_drives(ns: Namespace, cwd: Path) -> None:
     from uplam.datasets.folder import write_drive
 
-    for name in ("d1", "d2"):
-        write_drive(_drive(frames=2), cwd / name)
+    # two recordings (a copy of one drive would be refused as the same drive twice)
+    for seed, name in enumerate(("d1", "d2")):
+        write_drive(_drive(frames=2, seed=seed), cwd / name)
 
 
 # ---- checks of the blocks' comments -----------------------------------------------------

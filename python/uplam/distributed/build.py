@@ -282,19 +282,22 @@ def _all_failed(skipped: Sequence[SkippedDrive]) -> str:
     )
 
 
-# files that together say which recording a drive folder holds: an uplam drive's meta.json
-# (calibration, frame count, source) and timestamps; a KITTI raw drive's scan and oxts times
+# what says which recording a drive folder holds: files read whole, and the folder of its
+# scans, whose first file's first bytes are read (two drives of one car with timestamps from
+# 0 can share meta.json and timestamps.txt; their scans differ)
 _RECORDING_FILES = (
-    ("meta.json", "timestamps.txt"),
-    ("velodyne_points/timestamps.txt", "oxts/timestamps.txt"),
+    (("meta.json", "timestamps.txt"), "lidar"),
+    (("velodyne_points/timestamps.txt", "oxts/timestamps.txt"), "velodyne_points/data"),
 )
+_SCAN_BYTES = 1 << 16
 
 
 def _identities(path: str) -> list[object]:
     """Keys that name a drive beside its resolved path: (st_dev, st_ino) of the path and, for
     a folder, of its ``meta.json`` (the same drive through a bind mount, or a folder of hard
     links to another's files), and a digest of the files that say which recording it holds
-    (a copy of an uplam drive or of a KITTI raw drive: the same calibration and timestamps)."""
+    (a copy of an uplam drive or of a KITTI raw drive: the same calibration, timestamps and
+    first scan)."""
     out: list[object] = []
     for p in (path, os.path.join(path, "meta.json")):
         try:
@@ -302,7 +305,7 @@ def _identities(path: str) -> list[object]:
         except OSError:
             continue
         out.append((st.st_dev, st.st_ino))
-    for names in _RECORDING_FILES:
+    for names, scans in _RECORDING_FILES:
         files = [os.path.join(path, n) for n in names]
         if not all(os.path.isfile(f) for f in files):
             continue
@@ -311,7 +314,10 @@ def _identities(path: str) -> list[object]:
             for f in files:
                 with open(f, "rb") as fh:
                     digest.update(hashlib.sha256(fh.read()).digest())
-        except OSError:
+            first = min(os.listdir(os.path.join(path, scans)))
+            with open(os.path.join(path, scans, first), "rb") as fh:
+                digest.update(hashlib.sha256(fh.read(_SCAN_BYTES)).digest())
+        except (OSError, ValueError):  # no scan folder, an empty one, an unreadable file
             continue
         out.append(("recording", names, digest.hexdigest()))
         break
