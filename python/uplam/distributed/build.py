@@ -211,9 +211,16 @@ def build_map(
     try:
         with context as executor:
             partitions = plan_partitions(resolved, dist.chunk_frames)
-            job = _Job(executor, cfg, partitions, progress, skip, [i for i, _ in kept])
-            job.skipped = skipped
-            job.given_paths = [spec.path for spec in specs]
+            job = _Job(
+                executor,
+                cfg,
+                partitions,
+                progress,
+                skip_bad=skip,
+                drive_ids=[i for i, _ in kept],
+                given_paths=[spec.path for spec in specs],
+                skipped=skipped,
+            )
             try:
                 # named per build: never a user's folder, never another build's scratch
                 if scratch_parent is not None:
@@ -353,15 +360,18 @@ class _Job:
         cfg: UplamConfig,
         partitions: list[Partition],
         progress: bool,
-        skip_bad: bool = False,
-        drive_ids: list[int] | None = None,
+        *,
+        skip_bad: bool,
+        drive_ids: list[int],
+        given_paths: list[str],
+        skipped: tuple[SkippedDrive, ...],
     ) -> None:
         self.executor = executor
         self.skip_bad = skip_bad
         # the index, among the drives given, of each drive of the job (some may be skipped)
         self.drive_ids = drive_ids
-        self.skipped: tuple[SkippedDrive, ...] = ()
-        self.given_paths: list[str] = []
+        self.given_paths = given_paths
+        self.skipped = skipped
         self.cfg = cfg
         self.cfg_data = cfg.model_dump(mode="json")
         self.grid = GridSpec.from_config(cfg)
@@ -502,7 +512,7 @@ class _Job:
         reports = {
             name: np.concatenate([r[name] for r in with_rows]) for name in (with_rows or [{}])[0]
         }
-        if self.drive_ids is not None and "drive" in reports:
+        if "drive" in reports:
             # the drives' indices among those given (the job's differ when some were skipped)
             reports["drive"] = np.asarray(self.drive_ids, np.int64)[reports["drive"]]
         return BuildResult(
@@ -530,11 +540,8 @@ class _Job:
                 failed.setdefault(s.drive, s)
         if not failed:
             return [s for s in gathered if not isinstance(s, DriveFailure)]
-        ids = self.drive_ids or list(range(1 + max(p.drive for p in self.partitions)))
-        paths = {ids[p.drive]: p.source.path for p in self.partitions}
-        for i, path in enumerate(self.given_paths):
-            paths[i] = path
-        new = [SkippedDrive(ids[d], paths[ids[d]], f.reason) for d, f in failed.items()]
+        ids = self.drive_ids
+        new = [SkippedDrive(ids[d], self.given_paths[ids[d]], f.reason) for d, f in failed.items()]
         self.skipped = tuple(sorted([*self.skipped, *new], key=lambda s: s.drive))
         kept = [s for s in gathered if not isinstance(s, DriveFailure) and s.drive not in failed]
         if not kept:
