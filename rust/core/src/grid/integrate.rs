@@ -859,6 +859,120 @@ mod tests {
         }
     }
 
+    /// Every build of the block pass (portable, AVX2, AVX-512 where the CPU has them) with
+    /// `shape` against the scalar rule, point by point.
+    fn assert_builds_match_scalar<S: RecordShape>(
+        shape: S,
+        params: &GridParams,
+        input: &FrameInput<'_>,
+        n: usize,
+    ) {
+        let k = shape.k();
+        let scalar = Locator::new(params, &input.pose_world_lidar);
+        let mut builds: Vec<(&str, Vec<u32>, Vec<Run>, u64)> = Vec::new();
+        let mut run = |name: &'static str, f: &dyn Fn(&mut [u32], &mut Vec<Run>) -> u64| {
+            let mut out = vec![0u32; n];
+            let mut runs = Vec::new();
+            let bad = f(&mut out, &mut runs);
+            builds.push((name, out, runs, bad));
+        };
+        run("portable", &|o, r| scalar.chunk(shape, input, 0, o, r));
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2
+                run("avx2", &|o, r| unsafe {
+                    locate_chunk_avx2(&scalar, shape, input, 0, o, r)
+                });
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F
+                run("avx512", &|o, r| unsafe {
+                    locate_chunk_avx512(&scalar, shape, input, 0, o, r)
+                });
+            }
+        }
+        let (_, want_out, want_runs, want_bad) = &builds[0];
+        let mut invalid = 0;
+        for (i, &local) in want_out.iter().enumerate() {
+            let want = scalar.cell(
+                &input.points[3 * i..3 * i + 3],
+                &input.alpha[k * i..k * (i + 1)],
+                &input.log_odds[k * i..k * (i + 1)],
+            );
+            invalid += u64::from(want.is_none());
+            let got = want_runs
+                .iter()
+                .find(|r| (r.start..r.start + r.len).contains(&(i as u32)))
+                .map(|r| (r.tx, r.ty, local));
+            assert_eq!(got, want, "k = {k}, point {i}");
+        }
+        assert_eq!(*want_bad, invalid, "k = {k}");
+        assert!(
+            invalid > 0 && invalid < n as u64 / 10,
+            "k = {k}: {invalid} invalid"
+        );
+        for (name, out, runs, bad) in &builds[1..] {
+            assert_eq!(out, want_out, "k = {k}, {name}");
+            assert_eq!((runs, bad), (want_runs, want_bad), "k = {k}, {name}");
+        }
+    }
+
+    #[test]
+    fn every_build_and_record_shape_locates_like_the_scalar_path() {
+        // the Fixed<K, W> shapes production dispatches to (K = 1..8) and the run-time Layout
+        // (K = 9), each compiled for every vector unit: one answer
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let n = 1500;
+        for k in 1..=9 {
+            let params = GridParams::new(0.1, 64, k).unwrap_or_else(|e| panic!("{e}"));
+            let mut points = Vec::with_capacity(3 * n);
+            for i in 0..n {
+                // ring-like order with jumps, some far out
+                let r = 2.0 + (i % 300) as f32 * 0.13;
+                let a = (i as f32) * 0.011 + (next() % 7) as f32;
+                let far = if next() % 50 == 0 { 1e15 } else { 1.0 };
+                points.extend_from_slice(&[r * a.cos() * far, r * a.sin(), -1.5]);
+            }
+            let mut alpha = vec![0.0f32; k * n];
+            let mut log_odds = vec![0.0f32; k * n];
+            for v in alpha.iter_mut() {
+                *v = 1.0 + (next() % 1000) as f32 * 0.01;
+            }
+            for v in log_odds.iter_mut() {
+                *v = (next() % 2001) as f32 * 0.01 - 10.0;
+            }
+            for _ in 0..30 {
+                let i = (next() % n as u64) as usize;
+                match next() % 5 {
+                    0 => points[3 * i + (i % 3)] = f32::NAN,
+                    1 => alpha[k * i + (i % k)] = 0.5,
+                    2 => alpha[k * i + (i % k)] = f32::INFINITY,
+                    3 => log_odds[k * i + (i % k)] = f32::NAN,
+                    _ => points[3 * i] = f32::NEG_INFINITY,
+                }
+            }
+            let input = FrameInput {
+                points: &points,
+                pose_world_lidar: nalgebra::IsometryMatrix3::from_parts(
+                    nalgebra::Translation3::new(-31.7, 12.05, 1.7),
+                    nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), 0.37),
+                ),
+                alpha: &alpha,
+                log_odds: &log_odds,
+                instances: None,
+                timestamp: 0.0,
+            };
+            with_shape!(Layout::new(k), shape => assert_builds_match_scalar(shape, &params, &input, n));
+        }
+    }
+
     #[test]
     fn runs_cover_valid_points_and_merge_across_chunks() {
         let params = GridParams::new(1.0, 4, 1).unwrap_or_else(|e| panic!("{e}"));
