@@ -20,7 +20,12 @@ from uplam.localization.errors import (
     summarize,
 )
 from uplam.localization.estimate import PoseEstimate, estimate_pose
-from uplam.localization.filter import FilterStats, ParticleFilter, UpdateInfo
+from uplam.localization.filter import (
+    LOW_OVERLAP_FRACTION,
+    FilterStats,
+    ParticleFilter,
+    UpdateInfo,
+)
 from uplam.localization.localizer import LocalizationRun, Localizer
 from uplam.localization.maps import GlobalMap, LocalMap
 from uplam.localization.motion import MotionModel
@@ -33,6 +38,7 @@ from uplam.localization.windowed_map import WindowedGlobalMap
 
 __all__ = [
     "ABLATIONS",
+    "LOW_OVERLAP_FRACTION",
     "ErrorSummary",
     "FilterStats",
     "FrameErrors",

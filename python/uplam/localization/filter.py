@@ -23,6 +23,13 @@ single cell, or weights that are all zero / NaN leave the particles and weights 
 :class:`FilterStats` and logged. Non-finite odometry raises ValueError, or with
 ``on_invalid="skip"`` is counted and replaced by a zero increment with the spread noise.
 
+Lost-track signal: a score is computed over the cells a particle *compares* (SPEC 4), so a
+particle that puts the local map almost entirely off the mapped cells can score as well as a
+tracking one on a handful of agreeing cells. Each :class:`UpdateInfo` therefore carries the
+overlap (compared cells / local-map cells) of the best particle and its weighted mean over
+the particles, and ``w_fast / w_slow``; updates whose weighted mean overlap is below
+``low_overlap_fraction`` are counted (``FilterStats.low_overlap_updates``).
+
 Random numbers come from one ``numpy.random.Generator`` (seeded from the config's ``seed``
 unless one is passed); the Rust resampling draws from a PCG64 seeded from it, so the same seed
 gives the same numbers.
@@ -55,13 +62,25 @@ from uplam.localization.windowed_map import WindowedGlobalMap
 logger = logging.getLogger(__name__)
 
 UpdateStatus = Literal["ok", "empty_local_map", "no_overlap", "degenerate"]
+OnInvalid = Literal["raise", "skip"]
+
+LOW_OVERLAP_FRACTION = 0.5
+"""Default ``low_overlap_fraction`` of :class:`ParticleFilter`: an update whose particles
+compare, in the weighted mean, less than half of the local map's cells with mapped cells is
+counted as ``low_overlap_updates``. Tracking inside the mapped area compares most of them
+(0.75-0.99 on a simulated 60-frame drive in its own map); the share drops when the filter has
+left the map (lost) or the vehicle has (an unmapped stretch, a local map reaching past the
+map's edge). A filter lost *inside* the map (a few meters off along a road) keeps a high
+overlap: there, only lower scores tell."""
 
 
 @dataclass
 class FilterStats:
     """Counters of one filter's life (all start at 0). ``steps`` counts full cycles run by
     :meth:`ParticleFilter.step` or the :class:`~uplam.localization.Localizer`; ``updates``,
-    ``resamplings`` count those calls however they were made."""
+    ``resamplings`` count those calls however they were made. ``low_overlap_updates`` counts
+    the ``"ok"`` updates whose ``UpdateInfo.mean_overlap`` is below the filter's
+    ``low_overlap_fraction`` (an update without any overlap is a ``no_overlap_updates``)."""
 
     steps: int = 0
     updates: int = 0
@@ -70,6 +89,7 @@ class FilterStats:
     no_overlap_updates: int = 0
     degenerate_updates: int = 0
     nan_scores: int = 0
+    low_overlap_updates: int = 0
     invalid_odometry: int = 0
     spread_events: int = 0
     injected_particles: int = 0
@@ -81,13 +101,28 @@ class FilterStats:
 @dataclass(frozen=True)
 class UpdateInfo:
     """What one weight update did: status, the effective sample size after it, the best
-    particle's ``ln w`` and its class and instance scores (NaN when not scored)."""
+    particle's ``ln w`` and its class and instance scores (NaN when not scored).
+
+    How much the scores can be trusted (fractions in [0, 1]): ``best_overlap``, the share of
+    the local map's cells that the best particle compares with mapped cells (the scores are
+    computed over those cells only, so a best class score of 1.0 on 0.1 % of the local map
+    means nothing), and ``mean_overlap``, the same share averaged over the particles with
+    their weights after the update. Both are 0.0 for ``"no_overlap"`` and NaN for
+    ``"empty_local_map"`` and ``"degenerate"``. ``likelihood_ratio`` is ``w_fast / w_slow``
+    (the exponential averages of the mean particle likelihood that drive random-particle
+    injection, tracked whether injection is on or not): about 1 while the frames are
+    explained as well as before, well below 1 when the likelihood has dropped; NaN before the
+    first scored update.
+    """
 
     status: UpdateStatus
     ess: float
     best_log_weight: float
     best_class_score: float
     best_instance_score: float
+    best_overlap: float = float("nan")
+    mean_overlap: float = float("nan")
+    likelihood_ratio: float = float("nan")
 
 
 class ParticleFilter:
@@ -96,8 +131,13 @@ class ParticleFilter:
 
     global_map: the map to localize in (a windowed map is scored through dense windows around
     the particles, with the same scores); config: the ``localization`` section (defaults of
-    SPEC 4); rng: a ``numpy.random.Generator`` or an integer seed (default: ``config.seed``).
+    SPEC 4); rng: a ``numpy.random.Generator`` or an integer seed (default: ``config.seed``);
+    low_overlap_fraction: an ``"ok"`` update whose weighted mean overlap
+    (``UpdateInfo.mean_overlap``) is below it counts as ``stats.low_overlap_updates``
+    (default :data:`LOW_OVERLAP_FRACTION`, 0.5; 0 counts none). It only counts: the weights
+    are those of SPEC 4 whatever it is (``config.min_overlap`` is what changes the scores).
     Initialize with :meth:`initialize_gaussian` or :meth:`initialize_uniform` before stepping.
+    ``last_update`` is the :class:`UpdateInfo` of the latest :meth:`update` (None before).
     """
 
     def __init__(
@@ -105,6 +145,8 @@ class ParticleFilter:
         global_map: GlobalMap | WindowedGlobalMap,
         config: LocalizationConfig | None = None,
         rng: np.random.Generator | int | None = None,
+        *,
+        low_overlap_fraction: float = LOW_OVERLAP_FRACTION,
     ) -> None:
         if not isinstance(global_map, (GlobalMap, WindowedGlobalMap)):
             raise ValueError(
@@ -117,6 +159,10 @@ class ParticleFilter:
                 f"got {type(config).__name__}"
             )
         self.config = config or LocalizationConfig()
+        low = float(low_overlap_fraction)
+        if not 0.0 <= low <= 1.0:  # also refuses NaN
+            raise ValueError(f"low_overlap_fraction: must be in [0, 1], got {low_overlap_fraction}")
+        self.low_overlap_fraction = low
         if self.config.injection.enabled and not _can_sample_cells(global_map):
             raise ValueError(
                 "localization.injection: random particles are drawn from the map's cells, "
@@ -131,6 +177,7 @@ class ParticleFilter:
         self.log_weights = np.zeros(0)
         self.stats = FilterStats()
         self.last_scores: ParticleScores | None = None
+        self.last_update: UpdateInfo | None = None
         self._log_w_slow: float | None = None
         self._log_w_fast: float | None = None
         self._informative: np.ndarray | None = None
@@ -232,7 +279,7 @@ class ParticleFilter:
 
     # motion ---------------------------------------------------------------------------------
     def predict(
-        self, delta: np.ndarray | tuple[float, float, float], *, on_invalid: str = "raise"
+        self, delta: np.ndarray | tuple[float, float, float], *, on_invalid: OnInvalid = "raise"
     ) -> bool:
         """Move the particles by the odometry increment ``delta = (dx, dy, dyaw)`` (vehicle
         frame of the previous pose; meters, radians) with per-particle noise.
@@ -242,6 +289,7 @@ class ParticleFilter:
         (``stats.invalid_odometry``) and the particles only get the spread noise. Returns
         False when the increment was invalid.
         """
+        _check_on_invalid(on_invalid)
         self._require_particles()
         d = np.asarray(delta, dtype=np.float64)
         if d.shape != (3,):
@@ -282,7 +330,13 @@ class ParticleFilter:
 
     # measurement ----------------------------------------------------------------------------
     def update(self, local_map: LocalMap) -> UpdateInfo:
-        """Multiply the weights by the map-matching score of ``local_map`` (in log space)."""
+        """Multiply the weights by the map-matching score of ``local_map`` (in log space); the
+        returned info is also kept as ``last_update``."""
+        info = self._update(local_map)
+        self.last_update = info
+        return info
+
+    def _update(self, local_map: LocalMap) -> UpdateInfo:
         self._require_particles()
         if not isinstance(local_map, LocalMap):
             raise ValueError("local_map: expected a uplam.localization.LocalMap")
@@ -310,7 +364,7 @@ class ParticleFilter:
         if not np.any(scores.compared_cells > 0):
             self.stats.no_overlap_updates += 1
             self._note("no_overlap", "no particle overlaps the global map: weights kept")
-            return self._degenerate("no_overlap")
+            return self._degenerate("no_overlap", overlap=0.0)
         new = self.log_weights + ll
         top = np.max(new)
         if not np.isfinite(top):
@@ -321,19 +375,48 @@ class ParticleFilter:
         tracked = ll if self._injected is None or self._injected.all() else ll[~self._injected]
         self._track_likelihood(tracked)
         best = int(np.argmax(ll))
+        overlap = scores.compared_cells / float(len(local_map))
+        mean_overlap = float(np.sum(self.weights * overlap))
+        if mean_overlap < self.low_overlap_fraction:
+            self.stats.low_overlap_updates += 1
+            self._note(
+                "low_overlap",
+                f"the particles compare {100 * mean_overlap:.1f} % of the local map's cells "
+                f"(weighted mean, below low_overlap_fraction {self.low_overlap_fraction}): "
+                "the filter is likely lost, or the vehicle is outside the mapped area",
+            )
         return UpdateInfo(
             "ok",
             self.effective_sample_size(),
             float(ll[best]),
             float(scores.class_scores[best]),
             float(scores.instance_scores[best]),
+            best_overlap=float(overlap[best]),
+            mean_overlap=mean_overlap,
+            likelihood_ratio=self._likelihood_ratio(),
         )
 
-    def _degenerate(self, status: UpdateStatus) -> UpdateInfo:
+    def _degenerate(self, status: UpdateStatus, overlap: float = float("nan")) -> UpdateInfo:
         if self.config.degenerate_policy == "spread":
             self._spread()
         nan = float("nan")
-        return UpdateInfo(status, self.effective_sample_size(), nan, nan, nan)
+        return UpdateInfo(
+            status,
+            self.effective_sample_size(),
+            nan,
+            nan,
+            nan,
+            best_overlap=overlap,
+            mean_overlap=overlap,
+            likelihood_ratio=self._likelihood_ratio(),
+        )
+
+    def _likelihood_ratio(self) -> float:
+        """``w_fast / w_slow``; NaN before the averages start."""
+        if self._log_w_slow is None or self._log_w_fast is None:
+            return float("nan")
+        with np.errstate(invalid="ignore"):  # -inf - -inf: nothing explained either way
+            return float(np.exp(self._log_w_fast - self._log_w_slow))
 
     def _track_likelihood(self, ll: np.ndarray) -> None:
         """Exponential averages of the mean likelihood (log space), for injection.
@@ -414,11 +497,21 @@ class ParticleFilter:
         return True
 
     def step(
-        self, delta: np.ndarray | tuple[float, float, float] | None, local_map: LocalMap
+        self,
+        delta: np.ndarray | tuple[float, float, float] | None,
+        local_map: LocalMap,
+        *,
+        on_invalid: OnInvalid = "raise",
     ) -> PoseEstimate:
-        """predict (unless ``delta`` is None), update, estimate, resample; the estimate."""
+        """predict (unless ``delta`` is None), update, estimate, resample; the estimate.
+
+        on_invalid: as in :meth:`predict` (``"skip"``: a non-finite increment is counted and
+        the step goes on with the spread noise; ``"raise"``: ValueError, nothing changed and
+        the step not counted). The update's :class:`UpdateInfo` is ``last_update``.
+        """
+        _check_on_invalid(on_invalid)
         if delta is not None:
-            self.predict(delta)
+            self.predict(delta, on_invalid=on_invalid)
         self.update(local_map)
         estimate = self.estimate()
         self.resample()
@@ -486,6 +579,11 @@ class ParticleFilter:
         else:
             self._warned.add(kind)
             logger.warning("%s (further occurrences are counted in FilterStats)", message)
+
+
+def _check_on_invalid(on_invalid: str) -> None:
+    if on_invalid not in ("raise", "skip"):
+        raise ValueError(f"on_invalid: expected 'raise' or 'skip', got {on_invalid!r}")
 
 
 def _can_sample_cells(global_map: GlobalMap | WindowedGlobalMap) -> bool:
