@@ -49,7 +49,11 @@ class LocalizationRun:
     ground_truth: (N, 3) or None; errors / summary: per-frame errors and their MAE / RMSE
     (None without ground truth); step_ms: (N,) wall time of each filter step (predict, update,
     estimate, resample; the local map build excluded); particle_counts: (N,) particles after
-    each step; statuses: update status per frame; stats: the filter's counters.
+    each step; statuses: update status per frame; stats: the filter's counters;
+    best_overlaps / mean_overlaps: (N,) float64 per frame, the share of the local map's cells
+    compared with mapped cells by the best particle / on average over the particles with
+    their weights (``UpdateInfo.best_overlap``, ``mean_overlap``; a low share means the scores
+    rest on few cells: lost, or off the map); None in a run made without them.
     """
 
     seed: int
@@ -64,6 +68,8 @@ class LocalizationRun:
     errors: FrameErrors | None = None
     summary: ErrorSummary | None = None
     extra: dict[str, object] = field(default_factory=dict)
+    best_overlaps: np.ndarray | None = None
+    mean_overlaps: np.ndarray | None = None
 
     def poses(self) -> np.ndarray:
         """(N, 4, 4) float64 estimated poses world <- vehicle (z = 0, no roll / pitch)."""
@@ -220,6 +226,7 @@ class Localizer:
         cov = np.zeros((len(seeds), n, 3, 3))
         step_ms = np.zeros((len(seeds), n))
         counts = np.zeros((len(seeds), n), dtype=np.int64)
+        overlaps = np.zeros((len(seeds), n, 2))  # best, weighted mean
         statuses: list[list[str]] = [[] for _ in seeds]
         stamps = np.zeros(n)
         for i in tqdm(range(n), desc="localize", unit="frame", disable=not progress):
@@ -228,16 +235,14 @@ class Localizer:
             local = self.local_map(frame)
             for k, pf in enumerate(filters):
                 t0 = time.perf_counter()
-                if i > 0:
-                    pf.predict(increments[k][i - 1], on_invalid="skip")
-                info = pf.update(local)
-                e = pf.estimate()
-                pf.resample()
-                pf.stats.steps += 1
+                e = pf.step(increments[k][i - 1] if i > 0 else None, local, on_invalid="skip")
                 step_ms[k, i] = (time.perf_counter() - t0) * 1e3
+                info = pf.last_update
+                assert info is not None  # step() always updates
                 est[k, i], cov[k, i] = e.pose, e.covariance
                 counts[k, i] = pf.num_particles
                 statuses[k].append(info.status)
+                overlaps[k, i] = info.best_overlap, info.mean_overlap
 
         runs = []
         for k, s in enumerate(seeds):
@@ -251,6 +256,8 @@ class Localizer:
                 particle_counts=counts[k],
                 statuses=statuses[k],
                 stats=filters[k].stats,
+                best_overlaps=overlaps[k, :, 0],
+                mean_overlaps=overlaps[k, :, 1],
             )
             if gt is not None:
                 run.errors = frame_errors(est[k], gt)
