@@ -68,7 +68,7 @@ LOW_OVERLAP_FRACTION = 0.5
 """Default ``low_overlap_fraction`` of :class:`ParticleFilter`: an update whose particles
 compare, in the weighted mean, less than half of the local map's cells with mapped cells is
 counted as ``low_overlap_updates``. Tracking inside the mapped area compares most of them
-(0.75-0.99 on a simulated 60-frame drive in its own map); the share drops when the filter has
+(0.75-0.997 on a simulated 60-frame drive in its own map); the share drops when the filter has
 left the map (lost) or the vehicle has (an unmapped stretch, a local map reaching past the
 map's edge). A filter lost *inside* the map (a few meters off along a road) keeps a high
 overlap: there, only lower scores tell."""
@@ -110,9 +110,9 @@ class UpdateInfo:
     their weights after the update. Both are 0.0 for ``"no_overlap"`` and NaN for
     ``"empty_local_map"`` and ``"degenerate"``. ``likelihood_ratio`` is ``w_fast / w_slow``
     (the exponential averages of the mean particle likelihood that drive random-particle
-    injection, tracked whether injection is on or not): about 1 while the frames are
-    explained as well as before, well below 1 when the likelihood has dropped; NaN before the
-    first scored update.
+    injection, tracked whether injection is on or not): above 1 while the likelihood rises
+    (a converging filter), below 1 when the frames have been explained worse for a while; a
+    sudden loss need not lower it (docs/localization.md); NaN before the first scored update.
     """
 
     status: UpdateStatus
