@@ -5,7 +5,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -18,6 +21,9 @@ METHOD_HELP = "Aggregator of the exported images: evidential, log-odds-softmax o
 # Images of larger windows (e.g. a drive across a city at 0.1 m) are skipped with a warning;
 # the map file holds everything and PanopticMap.layers exports any sub-window.
 IMAGE_MAX_CELLS = 1 << 28
+# Below this share of the in-range points in front of a camera inside an image, a drive's
+# intrinsics or image size are likely wrong (the built-in drive: about 24 %).
+MIN_IN_IMAGE_SHARE = 0.01
 
 
 def _evaluate_against_ground_truth(
@@ -133,16 +139,21 @@ def _remove_stale(run_dir: Path, names: tuple[str, ...]) -> None:
         (run_dir / name).unlink(missing_ok=True)
 
 
-def _write_map_images(panoptic_map: Any, run_dir: Path, method: str, ros: Any) -> dict[str, Path]:
+def _write_map_images(
+    panoptic_map: Any, run_dir: Path, method: str, ros: Any, empty_cause: str | None = None
+) -> dict[str, Path]:
     """``panoptic.png``, ``uncertainty.png`` and the ROS map_server pair of ``method`` (``ros``:
-    the ``mapping.ros_export`` section); none (an empty dict, and a warning) when the map has
-    no cells or its window exceeds ``IMAGE_MAX_CELLS``."""
+    the ``mapping.ros_export`` section); none (an empty dict, and a warning, naming
+    ``empty_cause`` when given) when the map has no cells or its window exceeds
+    ``IMAGE_MAX_CELLS``."""
     from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
 
     window = panoptic_map.window()
     skipped = None
     if panoptic_map.num_cells == 0:
         skipped = "the map has no observed cells"
+        if empty_cause is not None:
+            skipped += f" ({empty_cause})"
     elif window.nx * window.ny > IMAGE_MAX_CELLS:
         skipped = (
             f"the map window is {window.nx} x {window.ny} cells, more than {IMAGE_MAX_CELLS} "
@@ -178,6 +189,100 @@ def window_summary(window: Any) -> dict[str, Any]:
         "ny": window.ny,
         "resolution_m": window.resolution,
     }
+
+
+def _share(value: float | None) -> float | None:
+    return None if value is None else round(value, 6)
+
+
+def point_shares(counts: Any) -> dict[str, float | None]:
+    """The normalized association figures of summary.json, in [0, 1] (None: no denominator):
+    ``in_image_of_in_front``, the share of the in-range points in front of a camera that land
+    in an image; ``not_void_of_in_image``, the share of those that are associated (not void).
+    counts: an :class:`~uplam.mapping.AssociationCounts`."""
+    return {
+        "in_image_of_in_front": _share(counts.in_image_share),
+        "not_void_of_in_image": _share(counts.not_void_share),
+    }
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.1f} %"
+
+
+def empty_map_cause(counters: Any, max_range_m: float) -> str | None:
+    """The likely cause of an empty map, from the point counts of a
+    :class:`~uplam.mapping.MappingCounters` (None when the drive has no points)."""
+    a = counters.association
+    finite = a.total - a.non_finite
+    in_range = finite - a.out_of_range
+    if a.total == 0:
+        return None
+    if finite == 0:
+        return f"all {a.total:,} points have NaN/inf coordinates"
+    if in_range == 0:
+        return (
+            f"all {finite:,} finite points beyond association.max_range_m {max_range_m:g} m: "
+            "are the points in metres?"
+        )
+    if a.in_front == 0:
+        return (
+            f"no point in front of any camera ({in_range:,} in-range points behind every "
+            "camera): is T_cam_lidar camera <- lidar?"
+        )
+    if a.in_image == 0:
+        return (
+            f"no point inside the images ({a.in_front:,} in-range points in front of a "
+            "camera): does K match the image size?"
+        )
+    if a.associated == 0:
+        bad = counters.non_finite_pixels
+        pixels = f", {bad:,} of them NaN/inf perception" if bad else ""
+        return (
+            f"all {a.in_image:,} points inside the images are on invalid pixels (void{pixels}): "
+            "is the perception's 'valid' mask inverted?"
+        )
+    if counters.integrated == 0:
+        return (
+            f"the grid took none of the {a.associated:,} associated points ({counters.invalid:,} "
+            f"without a cell, {counters.saturated:,} in full cells): are the poses sensible?"
+        )
+    return None
+
+
+def _low_in_image_share(counts: Any) -> str | None:
+    """A warning when few of the points in front of a camera land in an image (the map is
+    not empty, but the calibration likely wrong)."""
+    share = counts.in_image_share
+    if share is None or counts.in_image == 0 or share >= MIN_IN_IMAGE_SHARE:
+        return None
+    return (
+        f"only {_percent(share)} of the in-range points in front of a camera land inside an "
+        f"image (the built-in drive: about 24 %): does K match the image size, and is "
+        "T_cam_lidar camera <- lidar?"
+    )
+
+
+def _dataset_warnings(ds: Any) -> list[str]:
+    """The warnings the dataset's loader found about its perception input (e.g.
+    ``FolderDataset.perception_warnings``: probabilities stored as logits); none for a
+    loader without them."""
+    found = getattr(ds, "perception_warnings", None)
+    return [str(w) for w in found] if isinstance(found, list) else []
+
+
+@contextmanager
+def _loader_warnings_printed_here() -> Iterator[None]:
+    """Keep the loaders' logged warnings off Python's last-resort stderr handler while the
+    command runs: it prints them itself as ``warning: DRIVE: ...`` lines. Handlers that the
+    user configured still receive them."""
+    log = logging.getLogger("uplam.datasets")
+    quiet = logging.NullHandler()
+    log.addHandler(quiet)
+    try:
+        yield
+    finally:
+        log.removeHandler(quiet)
 
 
 def _write_tables(
@@ -380,31 +485,37 @@ def map_command(
     if workers is not None:
         raise _fail("--workers needs --scheduler (local or a scheduler address)")
     dataset = datasets[0]
-    try:
-        check_device_name(device)
-        ds = DataloaderRegistry.default().open(dataset, name=dataloader)
-        check_taxonomy(ds, cfg.taxonomy(), str(dataset))
-        provider = resolve_perception(perception, device)
-        check_taxonomy(provider, cfg.taxonomy(), f"--perception {perception}")
-        kind, _ = parse_pose_spec(poses)
-        if perception == "precomputed" and start < len(ds):
-            # fail before a long pose computation (e.g. KISS-ICP) if the drive has none
-            provider(ds[start])
-        # a corrupt ground truth fails here, not after the map is built and written
-        gt = gt_map(ds)
-        end = len(ds) if stop is None else min(stop, len(ds))
-        if start >= end:
-            raise ValueError(
-                f"--start {start} / --stop {stop}: no frames to map ({dataset} has {len(ds)})"
-            )
-    except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
-        raise _fail(error_text(exc)) from None
+    # the first perception file is read here (provider(ds[start])) or in the mapping loop
+    with _loader_warnings_printed_here():
+        try:
+            check_device_name(device)
+            ds = DataloaderRegistry.default().open(dataset, name=dataloader)
+            check_taxonomy(ds, cfg.taxonomy(), str(dataset))
+            provider = resolve_perception(perception, device)
+            check_taxonomy(provider, cfg.taxonomy(), f"--perception {perception}")
+            kind, _ = parse_pose_spec(poses)
+            if perception == "precomputed" and start < len(ds):
+                # fail before a long pose computation (e.g. KISS-ICP) if the drive has none
+                provider(ds[start])
+            # a corrupt ground truth fails here, not after the map is built and written
+            gt = gt_map(ds)
+            end = len(ds) if stop is None else min(stop, len(ds))
+            if start >= end:
+                raise ValueError(
+                    f"--start {start} / --stop {stop}: no frames to map ({dataset} has {len(ds)})"
+                )
+        except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
+            raise _fail(error_text(exc)) from None
+    # perception input warnings of the loader (e.g. probabilities stored as logits)
+    warnings = _dataset_warnings(ds)
+    for text in warnings:
+        typer.echo(f"warning: {dataset}: {text}", err=True)
 
     try:
         folder = RunFolder.open(out, cfg.run.results_dir)
     except OutputFolderError as exc:
         raise _fail(f"--out: {exc}") from None
-    with abandon_unfinished(folder):
+    with abandon_unfinished(folder), _loader_warnings_printed_here():
         run_dir = folder.path
         try:
             if kind == "dataset" and gt_poses(ds) is None:
@@ -442,13 +553,32 @@ def map_command(
             raise _fail(f"{dataset}: {text}", code=1) from None
         bar.close()
         elapsed = time.perf_counter() - t0
+        # perception warnings found in the loop (the first frame was not read before it),
+        # then the association figures' own
+        for text in _dataset_warnings(ds)[len(warnings) :]:
+            typer.echo(f"warning: {dataset}: {text}", err=True)
+            warnings.append(text)
+        c = builder.counters
+        empty_cause = empty_map_cause(c, cfg.association.max_range_m)
+        low_share = _low_in_image_share(c.association)
+        if low_share is not None:
+            typer.echo(f"warning: {dataset}: {low_share}", err=True)
+            warnings.append(low_share)
 
         panoptic_map = builder.final_map()
         chosen = cfg.mapping.method
         folder.begin_writing("summary.json", "metrics.json")
         files: dict[str, Path] = {"map": panoptic_map.save(run_dir / "map.npz")}
         window = panoptic_map.window()
-        files.update(_write_map_images(panoptic_map, run_dir, chosen, cfg.mapping.ros_export))
+        if panoptic_map.num_cells or empty_cause is None:
+            empty_cause = None
+        else:
+            warnings.append(f"the map has no observed cells: {empty_cause}")
+        files.update(
+            _write_map_images(
+                panoptic_map, run_dir, chosen, cfg.mapping.ros_export, empty_cause=empty_cause
+            )
+        )
         files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))
         scores = None
         unscored = _why_not_scored(panoptic_map, gt)
@@ -468,6 +598,8 @@ def map_command(
             "frames": builder.counters.frames,
             "frame_range": {"start": start, "stop": end},
             "points": builder.counters.to_dict(),
+            "point_shares": point_shares(c.association),
+            "perception_pixels": {"non_finite": c.non_finite_pixels},
             "observed_cells": panoptic_map.num_cells,
             "tiles": panoptic_map.num_tiles,
             "memory_bytes": panoptic_map.memory_bytes,
@@ -478,17 +610,22 @@ def map_command(
             "window": window_summary(window),
             "elapsed_s": round(elapsed, 3),
             "files": {k: v.name for k, v in files.items()},
+            "warnings": warnings,
         }
         atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
         folder.complete()
         if scores is not None:
             _print_scores_table(scores, cfg)
-        c = builder.counters
+        bad_pixels = (
+            f", {c.non_finite_pixels} NaN/inf perception pixels" if c.non_finite_pixels else ""
+        )
         typer.echo(
             f"mapped {c.frames} frames: {c.integrated} points integrated, {c.dropped} dropped "
             f"({c.association.non_finite} non-finite, {c.association.out_of_range} out of range, "
             f"{c.association.behind_cameras} behind cameras, "
             f"{c.association.outside_images} outside images, "
-            f"{c.association.void} void); {panoptic_map.num_cells} cells, "
-            f"{len(panoptic_map.landmarks)} landmarks -> {run_dir}"
+            f"{c.association.void} void{bad_pixels}); "
+            f"in an image: {_percent(c.association.in_image_share)} of the in-range points in "
+            f"front of a camera, {_percent(c.association.not_void_share)} of those not void; "
+            f"{panoptic_map.num_cells} cells, {len(panoptic_map.landmarks)} landmarks -> {run_dir}"
         )

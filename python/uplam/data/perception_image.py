@@ -32,6 +32,57 @@ def _alpha_of_logits(logits: np.ndarray) -> np.ndarray:
     return (softplus(logits.astype(np.float64)) + 1.0).astype(np.float32)
 
 
+# Tolerances of the checks of logits_findings: float16 storage rounds each value by up to
+# 2^-11 relative, so K probabilities sum to 1 within K * 2^-12 (0.005 at K = 20).
+_SUM_TOLERANCE = 0.02
+_MAX_LOG_PROBABILITY = 1e-3
+
+
+def logits_findings(logits: np.ndarray) -> list[str]:
+    """Signs that an (H, W, K) array given as logits holds something else: softmax
+    probabilities (every value in [0, 1], each pixel's channels summing to 1) or
+    log-probabilities (every value <= 0, each pixel's logsumexp 0). One sentence per finding,
+    naming the likely mistake; empty when the array looks like raw logits (or K < 2, where
+    the two cannot be told apart). NaN/inf pixels are left out. Costs a few passes over the
+    array: meant for one image of a drive, not every frame.
+    """
+    arr = np.asarray(logits)
+    if arr.ndim != 3 or arr.shape[2] < 2 or arr.dtype.kind != "f":
+        return []
+    flat = arr.reshape(-1, arr.shape[2]).astype(np.float64)
+    flat = flat[np.isfinite(flat).all(axis=1)]
+    if flat.shape[0] == 0:
+        return []
+    # softplus evidence is not shift-invariant (softmax is): probabilities or log-softmax
+    # stored as logits give a map of wrong confidence, silently
+    fix = (
+        "uplam needs the raw network logits o before softmax (alpha = softplus(o) + 1, not "
+        "shift-invariant); store those as 'logits', or Dirichlet parameters as 'alpha'"
+    )
+    low, high = float(flat.min()), float(flat.max())
+    if low >= 0.0 and high <= 1.0 and np.abs(flat.sum(axis=1) - 1.0).max() <= _SUM_TOLERANCE:
+        return [
+            "'logits' look like probabilities (softmax output: every value in [0, 1] and each "
+            f"pixel's channels sum to 1); {fix}"
+        ]
+    if high <= _MAX_LOG_PROBABILITY:
+        lse = high + np.log(np.exp(flat - high).sum(axis=1))
+        if np.abs(lse).max() <= _SUM_TOLERANCE:
+            return [
+                "'logits' look like log-probabilities (log-softmax output: every value <= 0 "
+                f"and each pixel's logsumexp over the channels is 0); {fix}"
+            ]
+    return []
+
+
+def _finite_pixels(values: np.ndarray) -> np.ndarray | None:
+    """(H, W) bool: pixels whose channels are all finite; None when all pixels are (the
+    common case, one pass over the array)."""
+    if np.isfinite(values).all():
+        return None
+    return np.isfinite(values).all(axis=2)
+
+
 def softmax_log_odds(logits: np.ndarray) -> np.ndarray:
     """``log(q^k / (1 - q^k))`` of ``q = softmax(o)`` over the last axis, float64, computed as
     ``o_k - logsumexp_{j != k} o_j``: exact where q itself would round to 0 or 1 (a float32 q
@@ -55,7 +106,9 @@ class PerceptionImage:
 
     alpha: (H, W, K) float32 Dirichlet parameters, each >= 1.
     instance: (H, W) int32 instance ids, 0 = none (only thing classes carry ids).
-    valid: (H, W) bool; False marks void pixels (none of the K classes: no information).
+    valid: (H, W) bool; False marks void pixels (none of the K classes: no information) and,
+        in an image made by :meth:`from_logits` or :meth:`from_evidence`, pixels whose values
+        held NaN or inf (:attr:`non_finite_pixels` counts them).
     logits: optional (H, W, K) float32 raw logits o; kept when known because recovering
         them from float32 alpha loses precision for very negative logits. The log-odds
         baseline uses them when present.
@@ -74,6 +127,7 @@ class PerceptionImage:
     logits: np.ndarray | None = None
     # per instance (set with object.__setattr__); a ClassVar to stay out of the fields
     _alpha: ClassVar[np.ndarray | None] = None
+    _non_finite_pixels: ClassVar[int] = 0
 
     def __init__(
         self,
@@ -119,18 +173,24 @@ class PerceptionImage:
 
         logits: (H, W, K) float, or (H, W, K + 1) with ``void_channel=True``, where the last
         channel is void: pixels whose argmax is void become invalid, and alpha comes from the
-        K class channels only. instance: (H, W) int ids or None (all 0).
+        K class channels only. instance: (H, W) int ids or None (all 0). Pixels with a NaN or
+        inf logit (in any channel, the void channel included) become invalid and their
+        logits 0; :attr:`non_finite_pixels` counts them.
         """
         raw = as_array(logits, "logits", (None, None, None), np.float32, shape_text="(H, W, K)")
-        if not np.all(np.isfinite(raw)):
-            raise ValueError("logits: contains NaN or inf")
         h, w, _ = raw.shape
+        finite = _finite_pixels(raw)
+        if finite is not None:
+            # a new array: the caller's buffer keeps its values
+            raw = np.where(finite[:, :, None], raw, np.float32(0.0))
         # checked before the void channel's argmax is combined with it (a (1, W) mask broadcast)
         mask = (
             np.ones((h, w), dtype=bool)
             if valid is None
             else as_array(valid, "valid", (h, w), np.bool_, shape_text=f"({h}, {w})")
         )
+        if finite is not None:
+            mask = mask & finite
         if void_channel:
             if raw.shape[2] < 2:
                 raise ValueError(
@@ -141,8 +201,8 @@ class PerceptionImage:
         if raw.shape[2] < 1:
             raise ValueError("alpha: expected shape (H, W, K) with K >= 1, got K = 0")
         inst = np.zeros((h, w), np.int32) if instance is None else instance
-        # alpha = softplus(o) + 1 of finite float32 logits is finite and >= 1: nothing to
-        # check, and it is computed when read
+        # alpha = softplus(o) + 1 of finite float32 logits (non-finite ones are 0 by now) is
+        # finite and >= 1: nothing to check, and it is computed when read
         kept = np.ascontiguousarray(raw)
         if np.may_share_memory(kept, logits):
             # alpha is computed later from these values: the caller's buffer must not reach it
@@ -151,6 +211,7 @@ class PerceptionImage:
         out._set_pixels(inst, mask, h, w)
         object.__setattr__(out, "logits", readonly(kept))
         object.__setattr__(out, "_alpha", None)
+        object.__setattr__(out, "_non_finite_pixels", 0 if finite is None else int((~finite).sum()))
         return out
 
     @classmethod
@@ -160,14 +221,24 @@ class PerceptionImage:
         instance: np.ndarray | None = None,
         valid: np.ndarray | None = None,
     ) -> PerceptionImage:
-        """From Dirichlet parameters alpha (H, W, K) >= 1 directly."""
+        """From Dirichlet parameters alpha (H, W, K) >= 1 directly. Pixels with a NaN or inf
+        alpha (in any channel) become invalid and their alpha 1 (no evidence);
+        :attr:`non_finite_pixels` counts them."""
         a = np.asarray(alpha)
         if a.ndim != 3:
             raise ValueError(f"alpha: expected shape (H, W, K), got {a.shape}")
         h, w, _ = a.shape
         inst = np.zeros((h, w), np.int32) if instance is None else instance
         mask = np.ones((h, w), dtype=bool) if valid is None else valid
-        return cls(alpha=a, instance=inst, valid=mask)
+        finite = _finite_pixels(a) if a.dtype.kind == "f" else None
+        if finite is not None:
+            # the mask is checked before it is combined (a (1, W) mask would broadcast)
+            mask = as_array(mask, "valid", (h, w), np.bool_, shape_text=f"({h}, {w})") & finite
+            a = np.where(finite[:, :, None], a, a.dtype.type(1.0))
+        out = cls(alpha=a, instance=inst, valid=mask)
+        if finite is not None:
+            object.__setattr__(out, "_non_finite_pixels", int((~finite).sum()))
+        return out
 
     # derived quantities -------------------------------------------------------------------
     @property  # type: ignore[no-redef]  # the `alpha` field is this property
@@ -191,6 +262,12 @@ class PerceptionImage:
         if self.logits is None:  # an image holds alpha or logits (or both)
             raise RuntimeError("PerceptionImage without alpha or logits")
         return self.logits
+
+    @property
+    def non_finite_pixels(self) -> int:
+        """Pixels that :meth:`from_logits` / :meth:`from_evidence` found NaN or inf in and made
+        invalid (0 for an image made otherwise)."""
+        return self._non_finite_pixels
 
     @property
     def height(self) -> int:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import shutil
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -51,6 +52,7 @@ from uplam.data import (
     gt_map,
     gt_poses,
 )
+from uplam.data.perception_image import logits_findings
 from uplam.geometry import GridWindow
 from uplam.io import atomic_write_bytes, atomic_write_text
 from uplam.io.npz import NpzError, read_npz
@@ -64,6 +66,8 @@ FRAME_DIGITS = 6
 DEFAULT_LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 WRITER_THREADS = 2
 MAX_PENDING_FRAMES = 4
+
+logger = logging.getLogger(__name__)
 
 
 class DriveFormatError(ValueError):
@@ -561,6 +565,11 @@ class FolderDataset:
     are None where the folder has no poses.txt / ground_truth; ``labels(i, camera)`` exists
     when the folder has label images. ``load_perception=False`` skips the perception files.
     Malformed, missing or truncated files raise :class:`DriveFormatError` naming the file.
+
+    ``perception_warnings``: what :func:`~uplam.data.perception_image.logits_findings` found
+    in the first ``logits`` array read (e.g. probabilities stored as logits), each as
+    ``"perception/<camera>/NNNNNN.npz: ..."`` (relative to the drive) and logged once as a
+    warning; empty until a perception file is read, and when the logits look right.
     """
 
     name: ClassVar[str] = "synthetic-folder"
@@ -679,6 +688,8 @@ class FolderDataset:
             )
         self._gt_map: GroundTruthMap | None = None
         self._gt_loaded = False
+        self.perception_warnings: list[str] = []
+        self._logits_checked = False
 
     # Dataset protocol -----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -758,10 +769,22 @@ class FolderDataset:
                         f"{key}: {arr.shape[2]} channels, the drive's taxonomy has {k} "
                         f"classes ({', '.join(self.taxonomy.names)})"
                     )
+                if key == "logits" and not self._logits_checked:
+                    self._check_logits(path, arr)
                 return build(as_array(arr, key, (*shape, None), np.float32))
         except ValueError as exc:
             raise DriveFormatError(f"{path}: {exc}") from exc
         raise DriveFormatError(f"{path}: needs an array 'logits' or 'alpha'")
+
+    def _check_logits(self, path: Path, logits: np.ndarray) -> None:
+        """Look once per drive for logits that are something else (:func:`logits_findings`):
+        a drive's files come from one network, and the check costs a few passes."""
+        # set first: frames read in parallel check (and warn) once, not once per thread
+        self._logits_checked = True
+        where = path.relative_to(self.path).as_posix()
+        for finding in logits_findings(logits):
+            self.perception_warnings.append(f"{where}: {finding}")
+            logger.warning("%s: %s", path, finding)
 
     def read_image(self, index: int, camera: str) -> np.ndarray | None:
         i = self._index(index)

@@ -16,7 +16,8 @@ carry no information and never compete.
 Every dropped point is counted in exactly one category, checked in this order: ``non_finite``
 (NaN/inf coordinate), ``out_of_range`` (range > max_range_m), ``behind_cameras`` (depth <= 0
 for every camera), ``outside_images`` (in front of some camera but inside no image), ``void``
-(inside some image, but only on void pixels). ``total = associated + all dropped``.
+(inside some image, but only on invalid pixels: void, or NaN/inf perception, which
+:meth:`PerceptionImage.from_logits` marks invalid). ``total = associated + all dropped``.
 """
 
 from __future__ import annotations
@@ -48,6 +49,27 @@ class AssociationCounts:
     def dropped(self) -> int:
         return self.total - self.associated
 
+    @property
+    def in_front(self) -> int:
+        """Finite points within range and in front of at least one camera."""
+        return self.total - self.non_finite - self.out_of_range - self.behind_cameras
+
+    @property
+    def in_image(self) -> int:
+        """Points inside at least one camera image (associated or void)."""
+        return self.void + self.associated
+
+    @property
+    def in_image_share(self) -> float | None:
+        """in_image / in_front, in [0, 1] (None when no point is in front of a camera): low
+        when the intrinsics or the image size are wrong (a good drive: about 0.24)."""
+        return self.in_image / self.in_front if self.in_front else None
+
+    @property
+    def not_void_share(self) -> float | None:
+        """associated / in_image, in [0, 1] (None when no point is inside an image)."""
+        return self.associated / self.in_image if self.in_image else None
+
     def __add__(self, other: AssociationCounts) -> AssociationCounts:
         return AssociationCounts(
             **{f.name: getattr(self, f.name) + getattr(other, f.name) for f in fields(self)}
@@ -74,6 +96,9 @@ class AugmentedPoints:
     source_index: (M,) int64 row of each point in the input scan (increasing).
     cameras: camera names, in calibration order.
     counts: what happened to the scan's points.
+    non_finite_pixels: pixels of the perception images (all cameras together) that held
+        NaN or inf and were invalid for that reason (:attr:`PerceptionImage.non_finite_pixels`);
+        pixels, not points.
     """
 
     points: np.ndarray
@@ -85,6 +110,7 @@ class AugmentedPoints:
     source_index: np.ndarray
     cameras: tuple[str, ...]
     counts: AssociationCounts
+    non_finite_pixels: int = 0
 
     def __post_init__(self) -> None:
         pts = as_array(self.points, "points", (None, 3), np.float32, shape_text="(M, 3)")
@@ -109,6 +135,10 @@ class AugmentedPoints:
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if not isinstance(self.counts, AssociationCounts):
             raise ValueError("counts: expected AssociationCounts")
+        bad = self.non_finite_pixels
+        if isinstance(bad, bool) or not isinstance(bad, int | np.integer) or bad < 0:
+            raise ValueError(f"non_finite_pixels: expected an integer >= 0, got {bad!r}")
+        object.__setattr__(self, "non_finite_pixels", int(bad))
         # read here, where association has just written the ids: map building asks for it
         # once per frame, when the array has long left the cache
         object.__setattr__(self, "_has_instances", bool(np.any(self.instance > 0)))
@@ -300,4 +330,5 @@ def associate(
         source_index=source.astype(np.int64),
         cameras=tuple(names),
         counts=counts,
+        non_finite_pixels=sum(perception[name].non_finite_pixels for name in names),
     )

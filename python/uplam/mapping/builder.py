@@ -39,7 +39,9 @@ class FrameReport:
     int64 at the world position, or non-finite values);
     saturated: points dropped because their cell was full; new_cells: cells observed for the
     first time; instances: landmark instances kept after filtering; instances_dropped:
-    instances with too few points after outlier rejection.
+    instances with too few points after outlier rejection; non_finite_pixels: perception
+    pixels (all cameras) made invalid for NaN/inf values (pixels, not points: the points on
+    them count as ``association.void``).
     """
 
     index: int
@@ -51,6 +53,7 @@ class FrameReport:
     new_cells: int = 0
     instances: int = 0
     instances_dropped: int = 0
+    non_finite_pixels: int = 0
 
     def to_dict(self) -> dict[str, float | int]:
         out: dict[str, float | int] = {"index": self.index, "timestamp": self.timestamp}
@@ -63,7 +66,8 @@ class FrameReport:
 
 @dataclass(frozen=True)
 class MappingCounters:
-    """Totals over the integrated frames (same meaning as :class:`FrameReport`)."""
+    """Totals over the integrated frames (same meaning as :class:`FrameReport`; ``to_dict``
+    holds the point counts, not ``non_finite_pixels``)."""
 
     frames: int = 0
     association: AssociationCounts = field(default_factory=AssociationCounts)
@@ -72,6 +76,7 @@ class MappingCounters:
     saturated: int = 0
     instances: int = 0
     instances_dropped: int = 0
+    non_finite_pixels: int = 0
 
     @property
     def non_finite(self) -> int:
@@ -92,6 +97,7 @@ class MappingCounters:
             saturated=self.saturated + r.saturated,
             instances=self.instances + r.instances,
             instances_dropped=self.instances_dropped + r.instances_dropped,
+            non_finite_pixels=self.non_finite_pixels + r.non_finite_pixels,
         )
 
     def to_dict(self) -> dict[str, int]:
@@ -239,7 +245,12 @@ class MapBuilder:
         ts = float(timestamp)
         if not np.isfinite(ts):
             raise ValueError(f"timestamp: must be finite seconds, got {timestamp}")
-        report = FrameReport(index=int(frame_index), timestamp=ts, association=augmented.counts)
+        report = FrameReport(
+            index=int(frame_index),
+            timestamp=ts,
+            association=augmented.counts,
+            non_finite_pixels=augmented.non_finite_pixels,
+        )
         with self._lock:
             if augmented.num_points == 0:
                 # nothing observed: the map and the tracker stay as they are
@@ -267,6 +278,7 @@ class MapBuilder:
                 new_cells=int(stats["new_cells"]),
                 instances=kept,
                 instances_dropped=dropped,
+                non_finite_pixels=augmented.non_finite_pixels,
             )
             self._record(report)
             return report
