@@ -152,8 +152,6 @@ def _write_map_images(
     skipped = None
     if panoptic_map.num_cells == 0:
         skipped = "the map has no observed cells"
-        if empty_cause is not None:
-            skipped += f" ({empty_cause})"
     elif window.nx * window.ny > IMAGE_MAX_CELLS:
         skipped = (
             f"the map window is {window.nx} x {window.ny} cells, more than {IMAGE_MAX_CELLS} "
@@ -161,7 +159,8 @@ def _write_map_images(
         )
     if skipped is not None:
         _remove_stale(run_dir, IMAGE_NAMES)
-        typer.echo(f"warning: {skipped}; skipped the PNG and map_server exports", err=True)
+        cause = "" if empty_cause is None else f"; likely cause: {empty_cause}"
+        typer.echo(f"warning: {skipped}; skipped the PNG and map_server exports{cause}", err=True)
         return {}
     files = {
         "panoptic_png": save_png(run_dir / "panoptic.png", panoptic_image(panoptic_map, method)),
@@ -227,13 +226,12 @@ def empty_map_cause(counters: Any, max_range_m: float) -> str | None:
         )
     if a.in_front == 0:
         return (
-            f"no point in front of any camera ({in_range:,} in-range points behind every "
-            "camera): is T_cam_lidar camera <- lidar?"
+            f"all {in_range:,} in-range points behind every camera: is T_cam_lidar camera <- lidar?"
         )
     if a.in_image == 0:
         return (
-            f"no point inside the images ({a.in_front:,} in-range points in front of a "
-            "camera): does K match the image size?"
+            f"none of the {a.in_front:,} in-range points in front of a camera inside an "
+            "image: does K match the image size?"
         )
     if a.associated == 0:
         bad = counters.non_finite_pixels
