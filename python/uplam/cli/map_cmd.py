@@ -255,7 +255,7 @@ def _low_in_image_share(counts: Any) -> str | None:
     if share is None or counts.in_image == 0 or share >= MIN_IN_IMAGE_SHARE:
         return None
     return (
-        f"only {_percent(share)} of the in-range points in front of a camera land inside an "
+        f"only {100 * share:.2g} % of the in-range points in front of a camera land inside an "
         f"image (the built-in drive: about 24 %): does K match the image size, and is "
         "T_cam_lidar camera <- lidar?"
     )
