@@ -180,7 +180,6 @@ def test_logits_image_is_independent_of_the_callers_buffer_and_a_dataclass():
         (np.array([[["a", "b"]]]), {}, "logits: expected numbers"),
         (np.zeros((2, 2), np.float32), {}, r"logits: expected shape \(H, W, K\)"),
         (np.full((1, 1, 2), 1e300), {}, "logits: finite values beyond the float32 range"),
-        (np.full((1, 1, 2), np.nan), {}, "logits: contains NaN or inf"),
         (
             np.zeros((2, 3, 3), np.float32),
             {"void_channel": True, "valid": np.ones((1, 3), bool)},
@@ -240,8 +239,12 @@ def test_perception_validation():
         PerceptionImage.from_evidence(np.full((2, 2, 4), 0.5))
     with pytest.raises(ValueError, match="instance"):
         PerceptionImage.from_evidence(np.ones((2, 2, 4)), instance=np.zeros((3, 2)))
-    with pytest.raises(ValueError, match="logits"):
-        PerceptionImage.from_logits(np.full((1, 1, 4), np.nan))
+    # a non-finite pixel is invalid (its points are void) and counted, not a frame error
+    logits = np.zeros((1, 2, 4), np.float32)
+    logits[0, 0, 2] = np.nan
+    per = PerceptionImage.from_logits(logits)
+    np.testing.assert_array_equal(per.valid, [[False, True]])
+    assert per.non_finite_pixels == 1
 
 
 def test_frame_validation():
