@@ -524,7 +524,7 @@ def map_command(
             folder.abandon()
             raise _fail(error_text(exc)) from None
 
-        builder = MapBuilder(cfg)
+        builder = MapBuilder.for_dataset(ds, cfg)  # the map on the drive's time_origin_s
         t0 = time.perf_counter()
         bar = tqdm(
             range(start, end),

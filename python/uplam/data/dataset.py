@@ -17,8 +17,11 @@ class Dataset(Protocol):
     """A drive: an indexable sequence of :class:`Frame`.
 
     Required: ``__len__`` and ``__getitem__(index) -> Frame``. Optional attributes, read with
-    :func:`gt_poses` and :func:`gt_map`: ``gt_poses`` ((N, 4, 4) float64 world <- vehicle, or
-    None) and ``gt_map`` (:class:`GroundTruthMap` or None).
+    :func:`gt_poses`, :func:`gt_map` and :func:`time_origin`: ``gt_poses`` ((N, 4, 4) float64
+    world <- vehicle, or None), ``gt_map`` (:class:`GroundTruthMap` or None) and
+    ``time_origin_s`` (where the drive's clock starts on a clock common to all drives, e.g.
+    POSIX seconds: frame ``i`` happened at ``time_origin_s + frame.timestamp``; None when
+    unknown).
     """
 
     def __len__(self) -> int: ...
@@ -43,6 +46,26 @@ def gt_map(dataset: Dataset) -> GroundTruthMap | None:
     if value is not None and not isinstance(value, GroundTruthMap):
         raise ValueError("gt_map: expected a GroundTruthMap or None")
     return value
+
+
+def time_origin(dataset: Dataset) -> float | None:
+    """The dataset's ``time_origin_s`` (seconds on a clock common to all drives, e.g. POSIX
+    time, at which its drive-relative ``Frame.timestamp`` 0 lies), or None when it has none.
+    Raises ValueError for a value that is not a finite number."""
+    return as_time_origin(getattr(dataset, "time_origin_s", None))
+
+
+def as_time_origin(value: object, what: str = "time_origin_s") -> float | None:
+    """``value`` as float seconds, or None for None; ValueError naming ``what`` when it is
+    not a finite number."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{what}: expected seconds (a number) or None, got {type(value).__name__}")
+    origin = float(value)
+    if not np.isfinite(origin):
+        raise ValueError(f"{what}: must be finite seconds, got {value!r}")
+    return origin
 
 
 def check_taxonomy(declaring: object, taxonomy: ClassTaxonomy, source: str) -> None:

@@ -4,7 +4,8 @@
 Users convert their own drives into it (docs/dataset-format.md is the reference)::
 
     DRIVE/
-      meta.json                       format, version, frame count, calibration, taxonomy
+      meta.json                       format, version, frame count, calibration, taxonomy,
+                                      optional time_origin_s (the clock's start, seconds)
       timestamps.txt                  one float per frame, seconds
       poses.txt                       optional: 12 floats per frame, the top 3 x 4 of the
                                       world <- vehicle pose, row-major (KITTI odometry layout)
@@ -52,6 +53,7 @@ from uplam.data import (
     gt_map,
     gt_poses,
 )
+from uplam.data.dataset import as_time_origin, time_origin
 from uplam.data.perception_image import logits_findings
 from uplam.geometry import GridWindow
 from uplam.io import atomic_write_bytes, atomic_write_text
@@ -216,8 +218,12 @@ def write_meta(
     contents: Mapping[str, bool],
     lidar_columns: Sequence[str] = DEFAULT_LIDAR_COLUMNS,
     source: Mapping[str, Any] | None = None,
+    time_origin_s: float | None = None,
 ) -> None:
-    meta = {
+    """Write ``meta.json`` (atomically). ``time_origin_s``: where the drive's clock
+    (timestamps.txt) starts on a clock common to all drives, e.g. POSIX seconds; written only
+    when known."""
+    meta: dict[str, Any] = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
         "num_frames": int(num_frames),
@@ -228,6 +234,9 @@ def write_meta(
         "contents": dict(contents),
         "source": dict(source or {}),
     }
+    origin = as_time_origin(time_origin_s)
+    if origin is not None:
+        meta["time_origin_s"] = origin
     atomic_write_text(folder / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 
@@ -446,6 +455,7 @@ def finish_drive(
             "ground_truth": truth is not None,
         },
         source=source,
+        time_origin_s=time_origin(dataset),
     )
 
 
@@ -464,7 +474,8 @@ def write_drive(
 ) -> Path:
     """Write ``dataset`` as an ``uplam-drive`` folder at ``out``; returns the folder.
 
-    Writes every frame, the dataset's ``gt_poses`` and ``gt_map`` if it has them, and per
+    Writes every frame, the dataset's ``gt_poses``, ``gt_map`` and ``time_origin_s`` if it
+    has them, and per
     camera the ground-truth label images when the dataset has ``labels(index, camera)`` and
     ``labels`` is true. ``progress(i)`` is called after each frame. ``out`` must be empty or
     absent; ``overwrite`` replaces an existing drive (:func:`prepare_drive_folder`).
@@ -563,8 +574,10 @@ class FolderDataset:
 
     Frames are read lazily. ``gt_poses`` ((N, 4, 4) float64 world <- vehicle) and ``gt_map``
     are None where the folder has no poses.txt / ground_truth; ``labels(i, camera)`` exists
-    when the folder has label images. ``load_perception=False`` skips the perception files.
-    Malformed, missing or truncated files raise :class:`DriveFormatError` naming the file.
+    when the folder has label images; ``time_origin_s`` is meta.json's key of that name (where
+    timestamps.txt's 0 lies on a clock common to all drives) or None.
+    ``load_perception=False`` skips the perception files. Malformed, missing or truncated
+    files raise :class:`DriveFormatError` naming the file.
 
     ``perception_warnings``: what :func:`~uplam.data.perception_image.logits_findings` found
     in the first ``logits`` array read (e.g. probabilities stored as logits), each as
@@ -654,6 +667,11 @@ class FolderDataset:
                 f"{list(self.calibration.camera_names)!r}"
             )
         self.taxonomy = _taxonomy_from_json(meta.get("taxonomy", []), meta_path)
+        try:
+            # where timestamps.txt's 0 lies on a clock common to all drives (optional)
+            self.time_origin_s = as_time_origin(meta.get("time_origin_s"))
+        except ValueError as exc:
+            raise DriveFormatError(f"{meta_path}: {exc}") from None
         self.meta = meta
         self.load_perception = load_perception
         self.timestamps = _read_text_rows(self.path / "timestamps.txt", 1, self.num_frames)[:, 0]

@@ -31,7 +31,10 @@ Frames and conventions:
   LiDAR.
 - Timestamps: seconds since the drive's first scan, from ``velodyne_points/timestamps.txt``
   (else ``image_0X/timestamps.txt``); without either, ``index * 0.1`` (KITTI records at 10 Hz)
-  and ``timestamp_source`` says so.
+  and ``timestamp_source`` says so. ``time_origin_s``: the file's first line as POSIX
+  seconds, its naive local date-time read as UTC (:func:`read_timestamps`): one clock for all
+  KITTI drives, so maps of several drives keep the later drive in "latest"; None without a
+  timestamps file.
 
 Frames carry ``images = {camera: (H, W, 3) uint8 RGB}`` (grey cameras 00/01 are expanded to
 three channels) and ``points (N, 4) float32`` (x, y, z, reflectance); no precomputed
@@ -40,6 +43,7 @@ perception.
 
 from __future__ import annotations
 
+import calendar
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -253,9 +257,21 @@ def oxts_poses(packets: np.ndarray, origin: Sequence[float] | None = None) -> np
 def parse_timestamps(path: str | Path) -> np.ndarray:
     """(N,) float64 seconds since the first line of a KITTI ``timestamps.txt``
     (``YYYY-MM-DD HH:MM:SS.fffffffff``, nanoseconds kept)."""
+    return read_timestamps(path)[0]
+
+
+def read_timestamps(path: str | Path) -> tuple[np.ndarray, float | None]:
+    """A KITTI ``timestamps.txt``: (N,) float64 seconds since its first line, and the first
+    line as POSIX seconds (None for an empty file).
+
+    KITTI writes naive local date-times (the recording's, Karlsruhe); they are read as UTC,
+    so the origin is offset from true POSIX time by the UTC offset, but the same for every
+    KITTI drive, which is what mapping several drives on one clock needs. In float64 the
+    origin (~1.3e9 s) keeps ~2.4e-7 s; the drive-relative times keep the nanoseconds."""
     p = Path(path)
     stamps: list[float] = []
     first: datetime | None = None
+    first_fraction = 0.0
     for number, line in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1):
         text = line.strip()
         if not text:
@@ -269,14 +285,18 @@ def parse_timestamps(path: str | Path) -> np.ndarray:
         except ValueError as exc:
             raise ValueError(f"{p}:{number}: not a KITTI timestamp: {text!r}") from exc
         if first is None:
-            first = moment
+            first, first_fraction = moment, fraction
         stamps.append((moment - first).total_seconds() + fraction)
         if len(stamps) > 1 and stamps[-1] <= stamps[-2]:
             # frames out of order or repeated: the latest-measurement map and the odometry
             # would take the file's order as the drive's
             raise ValueError(f"{p}:{number}: timestamp {text!r} is not after the line before")
     out = np.asarray(stamps, dtype=np.float64)
-    return out - out[0] if out.size else out
+    if first is None:
+        return out, None
+    # whole seconds first: calendar.timegm is exact, the fraction adds one rounding
+    origin = float(calendar.timegm(first.timetuple())) + first_fraction
+    return out - out[0], origin
 
 
 def read_velodyne_scan(path: str | Path) -> np.ndarray:
@@ -299,10 +319,11 @@ class KittiRawDataset:
     default: the drive's first packet. Several drives mapped together need one origin (the
     partitioned build passes the first drive's).
     Attributes: ``calibration`` (uplam), ``kitti_calibration`` (the raw matrices),
-    ``timestamps (N,)`` seconds, ``timestamp_source``, ``gt_poses`` ((N, 4, 4) world <- vehicle
-    from oxts, or None), ``geo_origin`` ((lat, lon, alt) of the world frame, or None without
-    oxts), ``pose_source`` (text), ``spinning_lidar = True`` (scans are one 360-degree
-    Velodyne sweep each; odometry may deskew them by azimuth).
+    ``timestamps (N,)`` seconds since the first scan, ``timestamp_source``, ``time_origin_s``
+    (POSIX seconds of the first timestamp, read as UTC, or None), ``gt_poses`` ((N, 4, 4)
+    world <- vehicle from oxts, or None), ``geo_origin`` ((lat, lon, alt) of the world frame,
+    or None without oxts), ``pose_source`` (text), ``spinning_lidar = True`` (scans are one
+    360-degree Velodyne sweep each; odometry may deskew them by azimuth).
     """
 
     name: ClassVar[str] = "kitti"
@@ -361,7 +382,9 @@ class KittiRawDataset:
             cameras=cams, T_vehicle_lidar=self.kitti_calibration.T_vehicle_lidar
         )
 
-        self.timestamps, self.timestamp_source = self._load_timestamps(len(stems))
+        self.timestamps, self.timestamp_source, self.time_origin_s = self._load_timestamps(
+            len(stems)
+        )
         self.geo_origin: tuple[float, float, float] | None = None
         self.gt_poses = self._load_oxts_poses(stems, origin)
         self.pose_source = (
@@ -424,16 +447,17 @@ class KittiRawDataset:
     def _check_index(self, index: int) -> int:
         return sequence_index(index, len(self), "a KITTI drive")
 
-    def _load_timestamps(self, n: int) -> tuple[np.ndarray, str]:
+    def _load_timestamps(self, n: int) -> tuple[np.ndarray, str, float | None]:
+        """Drive-relative seconds, where they come from, and the POSIX origin (or None)."""
         candidates = [self.path / "velodyne_points" / "timestamps.txt"]
         candidates += [self.path / cam / "timestamps.txt" for cam in self.camera_names]
         for candidate in candidates:
             if candidate.is_file():
-                stamps = parse_timestamps(candidate)
+                stamps, origin = read_timestamps(candidate)
                 if stamps.size != n:
                     raise ValueError(f"{candidate}: {stamps.size} timestamps for {n} frames")
-                return stamps, str(candidate.relative_to(self.path))
-        return np.arange(n, dtype=np.float64) * KITTI_FRAME_PERIOD_S, "assumed 10 Hz"
+                return stamps, str(candidate.relative_to(self.path)), origin
+        return np.arange(n, dtype=np.float64) * KITTI_FRAME_PERIOD_S, "assumed 10 Hz", None
 
     def _load_oxts_poses(
         self, stems: list[str], origin: Sequence[float] | None

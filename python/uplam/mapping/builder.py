@@ -18,6 +18,7 @@ import numpy as np
 from uplam import _core
 from uplam._validation import as_pose
 from uplam.config import UplamConfig
+from uplam.data.dataset import Dataset, as_time_origin, time_origin
 from uplam.data.frame import Frame
 from uplam.data.perception_image import PerceptionImage
 from uplam.mapping.association import AssociationCounts, AugmentedPoints, associate
@@ -118,16 +119,26 @@ class MapBuilder:
 
     config: grid resolution and tile size (``mapping``), association range (``association``),
     landmark filtering and tracking (``landmarks``), classes; defaults of SPEC when None.
+    time_origin_s: where the drive's clock starts on a clock common to all drives (seconds,
+    e.g. POSIX time; the dataset's ``time_origin_s``, see :func:`uplam.data.dataset.time_origin`
+    and :meth:`for_dataset`). The map stores ``time_origin_s + frame.timestamp`` as each
+    measurement's time, which is what "latest" compares when maps of several drives are
+    merged; None (the default) stores the drive-relative timestamps as they are (one drive, or
+    drives already on one clock). Float64 keeps POSIX seconds to ~2.4e-7 s. The frame reports
+    (:attr:`reports`) keep the drive-relative timestamps.
     One builder may be used from several threads: frames are associated in parallel, their
     map updates and :attr:`map` snapshots take turns (one lock per builder).
     """
 
-    def __init__(self, config: UplamConfig | None = None) -> None:
+    def __init__(
+        self, config: UplamConfig | None = None, *, time_origin_s: float | None = None
+    ) -> None:
         if config is not None and not isinstance(config, UplamConfig):
             raise ValueError(
                 f"config: expected a uplam.config.UplamConfig (the whole configuration, not "
                 f"one section), got {type(config).__name__}"
             )
+        self._time_origin_s = as_time_origin(time_origin_s)
         self.config = config if config is not None else UplamConfig()
         self.taxonomy = self.config.taxonomy()
         m = self.config.mapping
@@ -144,6 +155,17 @@ class MapBuilder:
         self._lock = threading.Lock()
         self.reports: list[FrameReport] = []
         """One :class:`FrameReport` per integrated frame, in order."""
+
+    @classmethod
+    def for_dataset(cls, dataset: Dataset, config: UplamConfig | None = None) -> MapBuilder:
+        """A builder for the frames of ``dataset``: its ``time_origin_s`` (None when it has
+        none) puts the map's timestamps on the common clock."""
+        return cls(config, time_origin_s=time_origin(dataset))
+
+    @property
+    def time_origin_s(self) -> float | None:
+        """Seconds added to each frame's timestamp in the map (None: nothing added)."""
+        return self._time_origin_s
 
     @property
     def counters(self) -> MappingCounters:
@@ -233,6 +255,8 @@ class MapBuilder:
         """Add already associated points (LiDAR frame) with their world <- lidar pose.
 
         The lower-level half of :meth:`integrate`, e.g. for points associated elsewhere.
+        timestamp: drive-relative seconds, as ``Frame.timestamp`` (the map stores it plus
+        :attr:`time_origin_s`).
         """
         if not isinstance(augmented, AugmentedPoints):
             raise ValueError("augmented: expected AugmentedPoints (see uplam.mapping.associate)")
@@ -245,6 +269,11 @@ class MapBuilder:
         ts = float(timestamp)
         if not np.isfinite(ts):
             raise ValueError(f"timestamp: must be finite seconds, got {timestamp}")
+        map_ts = ts if self._time_origin_s is None else self._time_origin_s + ts
+        if not np.isfinite(map_ts):
+            raise ValueError(
+                f"timestamp: {ts} s after time_origin_s {self._time_origin_s} s is not finite"
+            )
         report = FrameReport(
             index=int(frame_index),
             timestamp=ts,
@@ -266,7 +295,7 @@ class MapBuilder:
                 augmented.alpha,
                 augmented.log_odds,
                 ids,
-                ts,
+                map_ts,
             )
             report = FrameReport(
                 index=report.index,
