@@ -3,7 +3,8 @@
 - :func:`build_map`: many drives -> one map; frames partitioned per drive and in chunks,
   partial maps built by workers with the Rust grid, merged tile block by tile block, landmark
   tables re-associated (same class, 0.5 m) with consistent ids; in this process when no
-  scheduler is given.
+  scheduler is given. Drives whose map times overlap (no common clock) give a
+  :class:`ClockOverlapWarning`.
 - :class:`DriveSpec`: a drive as a worker opens it (path, dataloader, options, perception).
 - :class:`TileStore`: a map on disk as a Zarr group, one chunk per tile, read window by window;
   :func:`write_map` writes an in-memory map as one.
@@ -12,7 +13,7 @@ Importing this package imports neither dask nor zarr; they are needed (``uplam[d
 for a scheduler and for the store.
 """
 
-from uplam.distributed.build import BuildResult, build_map
+from uplam.distributed.build import BuildResult, ClockOverlapWarning, build_map
 from uplam.distributed.drives import DriveSpec, Partition, plan_partitions
 from uplam.distributed.landmarks import (
     LandmarkRemap,
@@ -34,6 +35,7 @@ __all__ = [
     "STORE_FORMAT_VERSION",
     "BuildResult",
     "CellBlock",
+    "ClockOverlapWarning",
     "DriveSpec",
     "GridSpec",
     "LandmarkRemap",

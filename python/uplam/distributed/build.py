@@ -28,10 +28,12 @@ single-process build does.
 from __future__ import annotations
 
 import hashlib
+import heapq
 import os
 import shutil
 import time
 import uuid
+import warnings
 from collections.abc import Sequence
 from contextlib import AbstractContextManager, nullcontext, suppress
 from dataclasses import dataclass, field
@@ -81,6 +83,11 @@ class SkippedDrive:
     reason: str
 
 
+class ClockOverlapWarning(UserWarning):
+    """Drives of one build whose map times (frame timestamps plus ``time_origin_s``)
+    overlap: they are not on one clock, so "latest" does not keep the later drive."""
+
+
 @dataclass(frozen=True, eq=False)
 class BuildResult:
     """What :func:`build_map` produced.
@@ -91,7 +98,8 @@ class BuildResult:
     the counters of :class:`uplam.mapping.FrameReport`; (F,) arrays, drives and frames in
     order); counters: their totals;
     partitions, blocks, workers: the size of the job; timings_s: seconds per stage; skipped:
-    the drives left out (``skip_bad_drives``), in drive order.
+    the drives left out (``skip_bad_drives``), in drive order; warnings: one line each, e.g.
+    drives whose map times overlap (:class:`ClockOverlapWarning`, also issued as a warning).
     """
 
     store: Any
@@ -104,6 +112,7 @@ class BuildResult:
     workers: int
     timings_s: dict[str, float] = field(default_factory=dict)
     skipped: tuple[SkippedDrive, ...] = ()
+    warnings: tuple[str, ...] = ()
 
     def open_map(self) -> PanopticMap:
         """The whole map in memory (from the store when there is one)."""
@@ -458,6 +467,11 @@ class _Job:
         handles, gathered = self.build_partials(scratch)
         summaries = self.leave_out_failed(gathered)
         self.timings["partials"] = time.perf_counter() - t0
+        notes = []
+        overlap = self.clock_overlap(summaries)
+        if overlap is not None:
+            warnings.warn(overlap, ClockOverlapWarning, stacklevel=2)
+            notes.append(overlap)
 
         t1 = time.perf_counter()
         landmarks, remaps = merge_landmark_tables(
@@ -526,6 +540,37 @@ class _Job:
             workers=self.executor.workers,
             timings_s=self.timings,
             skipped=self.skipped,
+            warnings=tuple(notes),
+        )
+
+    def clock_overlap(self, summaries: Sequence[PartialSummary]) -> str | None:
+        """The warning's text when the map-time ranges (timestamps plus ``time_origin_s``) of
+        two drives overlap, else None. The chunks of one drive are one range: they share the
+        drive's clock, so their times legitimately interleave."""
+        sources = {p.index: p.source for p in self.partitions}
+        ranges: dict[int, tuple[float, float]] = {}
+        for s in summaries:
+            stamps = s.reports["timestamp"]
+            if not stamps.size:
+                continue
+            origin = sources[s.partition].time_origin_s or 0.0
+            lo, hi = float(stamps.min()) + origin, float(stamps.max()) + origin
+            old = ranges.get(s.drive)
+            ranges[s.drive] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+        drives = overlapping(ranges)
+        if not drives:
+            return None
+        shown = ", ".join(
+            f"{self.given_paths[self.drive_ids[d]]} {ranges[d][0]:.3f}..{ranges[d][1]:.3f} s"
+            for d in drives[:4]
+        )
+        more = f" and {len(drives) - 4} more" if len(drives) > 4 else ""
+        return (
+            f"drives with overlapping map times ({shown}{more}): their timestamps are not on "
+            'one clock, so where they observed the same cell "latest" keeps the measurement '
+            "with the larger drive-relative time, not the later drive's; give each drive "
+            "where its clock starts (time_origin_s: a drive folder's meta.json key, KITTI's "
+            "timestamps.txt, DriveSpec(time_origin_s=...))"
         )
 
     def leave_out_failed(
@@ -547,6 +592,27 @@ class _Job:
         if not kept:
             raise ValueError(_all_failed(self.skipped))
         return kept
+
+
+def overlapping(ranges: dict[int, tuple[float, float]]) -> list[int]:
+    """The keys of the closed intervals ``(lo, hi)`` that overlap another one, sorted;
+    O(n log n) (a sweep in order of ``lo``, each interval marked at most once)."""
+    order = sorted(ranges, key=lambda k: ranges[k])
+    marked: set[int] = set()
+    ends: list[tuple[float, int]] = []  # heap of (hi, key) of the intervals begun so far
+    unmarked: list[int] = []  # begun, not yet marked, possibly still open
+    for key in order:
+        lo, hi = ranges[key]
+        while ends and ends[0][0] < lo:
+            heapq.heappop(ends)
+        if ends:
+            marked.add(key)
+            marked.update(k for k in unmarked if ranges[k][1] >= lo)
+            unmarked = []
+        heapq.heappush(ends, (hi, key))
+        if key not in marked:
+            unmarked.append(key)
+    return sorted(marked)
 
 
 def _assemble(

@@ -6,7 +6,8 @@ Outputs in the run folder: ``map.zarr`` (the tile store; with a scheduler or ``-
 ``map.npz`` and the image exports when the map has at most ``NPZ_MAX_CELLS`` cells (larger
 maps are queried window by window from the store), ``landmarks.csv``, ``frames.csv`` (one row
 per frame, with a first column ``drive``, the index in ``summary.json``'s ``datasets``, and a
-last column ``drive_path``), ``config.yaml`` and ``summary.json`` (with ``skipped_drives``).
+last column ``drive_path``), ``config.yaml`` and ``summary.json`` (with ``skipped_drives``,
+and ``warnings``: e.g. drives whose map times overlap).
 
 In this process without a store, the partial maps go to files in a hidden folder of the run
 folder (``.partials.new-*``, removed at the end; one a killed build left is removed by the next
@@ -29,6 +30,7 @@ import re
 import shutil
 import socket
 import uuid
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -183,7 +185,7 @@ def fleet_map(
     from uplam.data.dataset import check_taxonomy
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
-    from uplam.distributed.build import build_map, failed_part_way
+    from uplam.distributed.build import ClockOverlapWarning, build_map, failed_part_way
     from uplam.distributed.drives import DriveSpec
     from uplam.io import atomic_write_text
     from uplam.perception.providers import resolve_perception
@@ -251,17 +253,20 @@ def fleet_map(
         try:
             if partials_dir is not None:
                 partials_dir.mkdir()
-            result = build_map(
-                specs,
-                cfg,
-                scheduler=scheduler,
-                workers=workers,
-                store=store_path,
-                registry=registry,
-                progress=progress,
-                partials_dir=partials_dir,
-                skip_bad_drives=skip_bad_drives,
-            )
+            with warnings.catch_warnings():
+                # echoed below as one "warning:" line, and kept in summary.json
+                warnings.simplefilter("ignore", ClockOverlapWarning)
+                result = build_map(
+                    specs,
+                    cfg,
+                    scheduler=scheduler,
+                    workers=workers,
+                    store=store_path,
+                    registry=registry,
+                    progress=progress,
+                    partials_dir=partials_dir,
+                    skip_bad_drives=skip_bad_drives,
+                )
             # before the folder's first new file: an earlier run's summary (and a single-drive
             # run's metrics.json, which this build does not write) would describe other files
             for marker in ("summary.json", "metrics.json"):
@@ -280,6 +285,8 @@ def fleet_map(
         raise _fail(_message(exc), code=1 if failed_part_way(exc) else 2) from None
     for skipped in result.skipped:
         typer.echo(f"warning: skipped drive {skipped.path}: {skipped.reason}", err=True)
+    for note in result.warnings:
+        typer.echo(f"warning: {note}", err=True)
     if final_path is not None and result.store is not None:
         from uplam.distributed.store import TileStore
 
@@ -320,6 +327,8 @@ def fleet_map(
         "skipped_drives": [
             {"drive": s.drive, "path": s.path, "reason": s.reason} for s in result.skipped
         ],
+        # what the build warned of (e.g. drives whose map times overlap: no common clock)
+        "warnings": list(result.warnings),
         "method": cfg.mapping.method,
         "perception": perception,
         "poses": poses,

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from uplam.classes import ClassTaxonomy
-from uplam.data.dataset import Dataset, check_taxonomy, gt_poses
+from uplam.data.dataset import Dataset, as_time_origin, check_taxonomy, gt_poses, time_origin
 from uplam.data.registry import DataloaderRegistry
 
 
@@ -66,7 +66,9 @@ class DriveSpec:
     options: keyword options of the loader (JSON-able); perception: a perception spec
     (``uplam.perception.providers``); device: for network perception; poses: (N, 4, 4) float64
     world <- vehicle for frames ``start .. stop`` (None: the dataset's ``gt_poses``, else each
-    frame's ``pose_world_vehicle``); start, stop: the frame range (stop None = all).
+    frame's ``pose_world_vehicle``); start, stop: the frame range (stop None = all);
+    time_origin_s: where the drive's clock starts on the clock common to all drives (seconds,
+    e.g. POSIX), for a loader that does not know it (None: the dataset's ``time_origin_s``).
     """
 
     path: str
@@ -77,9 +79,11 @@ class DriveSpec:
     poses: np.ndarray | None = None
     start: int = 0
     stop: int | None = None
+    time_origin_s: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "path", str(self.path))
+        object.__setattr__(self, "time_origin_s", as_time_origin(self.time_origin_s))
         try:
             json.dumps(dict(self.options))
         except (TypeError, ValueError) as exc:
@@ -95,9 +99,9 @@ class DriveSpec:
     def resolved(
         self, registry: DataloaderRegistry | None = None, taxonomy: ClassTaxonomy | None = None
     ) -> ResolvedDrive:
-        """Resolve the loader to an importable reference and count the frames (opens the
-        drive once here, on the client); with ``taxonomy``, a drive that declares other
-        classes is refused."""
+        """Resolve the loader to an importable reference, count the frames and fix the time
+        origin (opens the drive once here, on the client); with ``taxonomy``, a drive that
+        declares other classes is refused."""
         reg = registry if registry is not None else DataloaderRegistry.default()
         path = Path(self.path).expanduser()
         if self.dataloader is not None and ":" in self.dataloader:
@@ -130,6 +134,9 @@ class DriveSpec:
             stop=stop,
             has_gt_poses=gt_poses(dataset) is not None,
             geo_origin=getattr(dataset, "geo_origin", None),
+            time_origin_s=(
+                self.time_origin_s if self.time_origin_s is not None else time_origin(dataset)
+            ),
         )
 
 
@@ -149,6 +156,9 @@ class ResolvedDrive:
     # (lat, lon, alt) of the drive's world frame when its loader converts GNSS poses (KITTI
     # oxts); such a loader takes an ``origin`` option to use another drive's frame
     geo_origin: tuple[float, float, float] | None = None
+    # seconds added to the drive's frame timestamps in the map (the common clock), fixed here
+    # on the client so that every chunk of the drive uses the same; None: nothing added
+    time_origin_s: float | None = None
 
     @property
     def num_frames(self) -> int:

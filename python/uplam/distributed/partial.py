@@ -197,7 +197,8 @@ def build_partial(partition: Partition, config: Mapping[str, Any]) -> PartialMap
 
     config: ``UplamConfig.model_dump(mode="json")`` (a plain dict crosses process borders).
     Poses: the partition's ``poses`` when given, else the dataset's ``gt_poses``, else each
-    frame's ``pose_world_vehicle`` (the rule of ``uplam map``).
+    frame's ``pose_world_vehicle`` (the rule of ``uplam map``). Map timestamps: the frames'
+    plus the drive's ``time_origin_s`` as resolved on the client (the same for every chunk).
     """
     from uplam.data.dataset import gt_poses
     from uplam.perception.providers import resolve_perception
@@ -207,7 +208,7 @@ def build_partial(partition: Partition, config: Mapping[str, Any]) -> PartialMap
     dataset = partition.source.open()
     provider = resolve_perception(partition.source.perception, partition.source.device)
     table = gt_poses(dataset) if partition.poses is None else None
-    builder = MapBuilder(cfg)
+    builder = MapBuilder(cfg, time_origin_s=partition.source.time_origin_s)
     entry = None
     for i in range(partition.start, partition.stop):
         frame = dataset[i]
