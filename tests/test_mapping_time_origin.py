@@ -179,7 +179,12 @@ def test_drives_without_one_clock_are_warned_of_once(two_days, tmp_path):
     text = result.warnings[0]
     assert str(two_days[0]) in text and str(two_days[1]) in text
     assert "0.000..1.900 s" in text and '"latest"' in text and "time_origin_s" in text
-    assert "\n" not in text
+    assert "2 of them state no clock start" in text and "\n" not in text
+    assert caught[0].filename == __file__  # points at the caller of build_map
+    # origins stated but overlapping (e.g. two cars at the same time): a softer note
+    specs = [DriveSpec(str(p), time_origin_s=DAY1) for p in two_days]
+    with pytest.warns(ClockOverlapWarning, match="recorded at the same time"):
+        build_map(specs)
     # the CLI: one warning line, and the same text in summary.json
     out = tmp_path / "run"
     args = ["map", *map(str, two_days), "--out", str(out), "--no-progress"]

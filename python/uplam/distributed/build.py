@@ -470,7 +470,8 @@ class _Job:
         notes = []
         overlap = self.clock_overlap(summaries)
         if overlap is not None:
-            warnings.warn(overlap, ClockOverlapWarning, stacklevel=2)
+            # stacklevel: the caller of build_map
+            warnings.warn(overlap, ClockOverlapWarning, stacklevel=3)
             notes.append(overlap)
 
         t1 = time.perf_counter()
@@ -549,12 +550,16 @@ class _Job:
         drive's clock, so their times legitimately interleave."""
         sources = {p.index: p.source for p in self.partitions}
         ranges: dict[int, tuple[float, float]] = {}
+        unclocked: set[int] = set()
         for s in summaries:
             stamps = s.reports["timestamp"]
             if not stamps.size:
                 continue
-            origin = sources[s.partition].time_origin_s or 0.0
-            lo, hi = float(stamps.min()) + origin, float(stamps.max()) + origin
+            origin = sources[s.partition].time_origin_s
+            if origin is None:
+                unclocked.add(s.drive)
+            shift = 0.0 if origin is None else origin
+            lo, hi = float(stamps.min()) + shift, float(stamps.max()) + shift
             old = ranges.get(s.drive)
             ranges[s.drive] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
         drives = overlapping(ranges)
@@ -565,12 +570,22 @@ class _Job:
             for d in drives[:4]
         )
         more = f" and {len(drives) - 4} more" if len(drives) > 4 else ""
+        head = (
+            f"drives with overlapping map times ({shown}{more}): in a cell both observed, "
+            '"latest" keeps the measurement with the larger map time'
+        )
+        without = sum(d in unclocked for d in drives)
+        if not without:
+            # every origin stated: drives recorded at the same time overlap legitimately
+            return (
+                f"{head}, right for drives recorded at the same time; otherwise check their "
+                "time_origin_s"
+            )
         return (
-            f"drives with overlapping map times ({shown}{more}): their timestamps are not on "
-            'one clock, so where they observed the same cell "latest" keeps the measurement '
-            "with the larger drive-relative time, not the later drive's; give each drive "
-            "where its clock starts (time_origin_s: a drive folder's meta.json key, KITTI's "
-            "timestamps.txt, DriveSpec(time_origin_s=...))"
+            f"{head}, which is not the later drive's: {without} of them state no clock start, "
+            "so their times are drive-relative; give each drive where its clock starts "
+            "(time_origin_s: a drive folder's meta.json key, KITTI's timestamps.txt, "
+            "DriveSpec(time_origin_s=...))"
         )
 
     def leave_out_failed(
