@@ -6,6 +6,7 @@ its own section; ``UplamConfig`` is the whole file ``uplam config dump`` writes.
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import Field, NonNegativeInt, field_validator, model_validator
@@ -115,6 +116,21 @@ class LocalizationConfig(ConfigModel):
     spread_sigma_yaw_rad: float = Field(0.02, ge=0, description="extra noise of 'spread'")
     kld: KldConfig = Field(default_factory=KldConfig)
     injection: InjectionConfig = Field(default_factory=InjectionConfig)
+
+    @field_validator("init_offset")
+    @classmethod
+    def _yaw_offset_in_radians(
+        cls, value: tuple[float, float, float]
+    ) -> tuple[float, float, float]:
+        # beyond pi an offset equals a smaller one of the other sign: no one writes that in
+        # radians, but 5 meant as degrees is 5 rad here (the localization then fails silently)
+        yaw = value[2]
+        if abs(yaw) > math.pi:
+            raise ValueError(
+                f"init_offset: the yaw offset (third value) is in radians, |dyaw| <= pi; got "
+                f"{yaw:g} (in degrees? {yaw:g} deg = {math.radians(yaw):.4f} rad)"
+            )
+        return value
 
 
 class OdometryConfig(ConfigModel):
