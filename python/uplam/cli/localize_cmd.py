@@ -158,6 +158,7 @@ def localize(
         localizer = Localizer(global_map, cfg, perception=per)
     except (FileNotFoundError, KeyError, ValueError, ImportError) as exc:
         raise refused(exc) from None
+    warnings = _plausibility_warnings(ds, reference, str(dataset), cfg)
     try:
         runs = localizer.run(
             ds,
@@ -177,7 +178,15 @@ def localize(
     with abandon_unfinished(folder):
         folder.begin_writing("metrics.json")
         _write_outputs(
-            folder.path, runs, cfg, dataset, map_dir, global_map, odometry, reference_spec
+            folder.path,
+            runs,
+            cfg,
+            dataset,
+            map_dir,
+            global_map,
+            odometry,
+            reference_spec,
+            warnings,
         )
         folder.complete()
     typer.echo(f"wrote {folder.path}")
@@ -192,8 +201,10 @@ def _write_outputs(
     global_map: Any,
     odometry: str,
     reference_spec: str,
+    warnings: list[str],
 ) -> None:
-    """The run folder's files (metrics.json last) and the metrics table."""
+    """The run folder's files (metrics.json last, with the plausibility ``warnings``) and the
+    metrics table."""
     from uplam.io.atomic import atomic_write_text
     from uplam.localization import aggregate_over_seeds
     from uplam.localization.plots import plot_errors, plot_trajectories_on_map
@@ -228,6 +239,7 @@ def _write_outputs(
         "seeds": [r.seed for r in runs],
         "units": {"distances": "m", "yaw": "deg"},
         "per_seed": per_seed,
+        "warnings": warnings,
     }
     summaries = [r.summary for r in runs if r.summary is not None]
     if summaries:
@@ -258,6 +270,22 @@ _TABLE_ERRORS = (
     ("rmse", "translational", "RMSE trans"),
     ("rmse", "yaw", "RMSE yaw"),
 )
+
+
+def _plausibility_warnings(
+    ds: Dataset, reference: np.ndarray | None, label: str, cfg: UplamConfig
+) -> list[str]:
+    """The plausibility findings of the drive (its ``reference`` poses world <- vehicle, None:
+    its own) and of the localization section, each printed once on stderr (``warning: LABEL:
+    message``; a configuration finding names its field instead); the lines for metrics.json."""
+    from uplam.cli.map_cmd import drive_warnings
+    from uplam.data.plausibility import check_localization_config
+
+    lines = drive_warnings(ds, reference, label)
+    for finding in check_localization_config(cfg.localization):
+        typer.echo(f"warning: {finding.message}", err=True)
+        lines.append(finding.message)
+    return lines
 
 
 def _print_metrics_table(metrics: dict[str, Any]) -> None:

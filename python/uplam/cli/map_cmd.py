@@ -301,6 +301,38 @@ def _write_tables(
     return files
 
 
+def drive_warnings(ds: Any, poses: Any, label: str) -> list[str]:
+    """The plausibility findings of a drive (:func:`uplam.data.plausibility.check_drive`; poses
+    (N, 4, 4) world <- vehicle, or None for the dataset's own), each printed once on stderr as
+    ``warning: LABEL: message``; returns the ``LABEL: message`` lines for the run's summary."""
+    from uplam.data.plausibility import check_drive
+
+    lines = [f"{label}: {finding.message}" for finding in check_drive(ds, poses)]
+    for line in lines:
+        typer.echo(f"warning: {line}", err=True)
+    return lines
+
+
+def _fleet_warnings(datasets: list[Path], dataloader: str | None, poses: str) -> list[str]:
+    """:func:`drive_warnings` of each drive of a multi-drive build, opened here only for the
+    checks: a drive that cannot be opened is left to the build to report (or skip)."""
+    from uplam.data.pose_sources import parse_pose_spec, resolve_poses
+    from uplam.data.registry import DataloaderRegistry
+
+    registry = DataloaderRegistry.default()
+    lines: list[str] = []
+    for path in datasets:
+        try:
+            kind, _ = parse_pose_spec(poses)
+            ds = registry.open(path, name=dataloader)
+            # a pose file is cheap to read; odometry (kiss-icp) is computed by the build only
+            table = resolve_poses(poses, ds, None, progress=False) if kind == "file" else None
+        except Exception:
+            continue
+        lines += drive_warnings(ds, table, str(path))
+    return lines
+
+
 def read_drive_list(source: str) -> list[Path]:
     """The drive paths of a list file (``--drives-from``): one path per line; blank lines and
     lines starting with ``#`` (after spaces) are ignored, spaces around a path are stripped.
@@ -458,6 +490,7 @@ def map_command(
             raise _fail(f"--out: {exc}") from None
         try:
             with abandon_unfinished(fleet_folder):
+                fleet_warnings = _fleet_warnings(datasets, dataloader, poses)
                 fleet_map(
                     datasets,
                     run_dir=fleet_folder.path,
@@ -474,6 +507,11 @@ def map_command(
                     progress=progress,
                     skip_bad_drives=skip_bad_drives,
                 )
+                # fleet_map wrote summary.json; the plausibility warnings join it here
+                summary_path = fleet_folder.path / "summary.json"
+                fleet_summary = json.loads(summary_path.read_text(encoding="utf-8"))
+                fleet_summary["warnings"] = fleet_warnings
+                atomic_write_text(summary_path, json.dumps(fleet_summary, indent=2) + "\n")
         except typer.Exit as exc:
             if exc.exit_code:
                 fleet_folder.abandon()
@@ -523,6 +561,8 @@ def map_command(
         except (ValueError, FileNotFoundError, ImportError) as exc:
             folder.abandon()
             raise _fail(error_text(exc)) from None
+        # plausibility of the poses, timestamps and calibration: warnings, not errors
+        warnings = drive_warnings(ds, pose_table, str(dataset))
 
         builder = MapBuilder.for_dataset(ds, cfg)  # the map on the drive's time_origin_s
         t0 = time.perf_counter()
@@ -610,6 +650,7 @@ def map_command(
             "files": {k: v.name for k, v in files.items()},
             "warnings": warnings,
         }
+        summary["warnings"] = warnings
         atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
         folder.complete()
         if scores is not None:
