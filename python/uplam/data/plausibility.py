@@ -170,7 +170,8 @@ def check_pose_plausibility(
                     "poses-direction",
                     f"poses: the vehicle moves forward (+x) in only {pct:.0f} % of its "
                     f"{fig.moving_steps} moving steps (median t_x/|t| = {fig.forward:.2f}): are "
-                    "the poses world <- vehicle (not inverted) with x forward?",
+                    "the poses world <- vehicle (not inverted), with x forward and the "
+                    "rotation not transposed?",
                 )
             )
     if fig.speed_mps is not None and fig.speed_mps > MAX_SPEED_MPS:
