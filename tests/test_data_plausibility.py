@@ -242,10 +242,16 @@ def test_uplam_map_of_several_drives_warns_per_drive(written, tmp_path):
     args = ["--out", str(out), "--no-progress", "--set", "mapping.resolution_m=0.5"]
     r = CliRunner().invoke(app, ["map", str(written), str(ns), *args])
     assert r.exit_code == 0, r.output
-    lines = [x for x in r.stderr.splitlines() if x.startswith("warning: ")]
+    # the two drives' clocks both start at 0: the build's clock-overlap warning comes too
+    lines = [
+        x
+        for x in r.stderr.splitlines()
+        if x.startswith("warning: ") and "overlapping map times" not in x
+    ]
     assert [x.split(": ")[1] for x in lines] == [str(ns)]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["warnings"] == [lines[0].removeprefix("warning: ")]
+    assert summary["warnings"][0] == lines[0].removeprefix("warning: ")
+    assert len(summary["warnings"]) == 2 and "overlapping map times" in summary["warnings"][1]
     assert summary["datasets"] == [str(written), str(ns)]
 
 

@@ -90,7 +90,7 @@ def test_normalized_outputs_stored_as_logits_are_reported_once(drive, tmp_path, 
     expected = f"warning: {drive}: {first}: 'logits' look like {looks_like} "
     lines = [line for line in result.stderr.splitlines() if "'logits' look like" in line]
     assert len(lines) == 1 and lines[0].startswith(expected), result.stderr
-    assert summary["warnings"] == [lines[0].removeprefix(f"warning: {drive}: ")]
+    assert summary["warnings"] == [lines[0].removeprefix("warning: ")]
     # the loader checks the first logits it reads, once; from_logits itself does not warn
     ds = FolderDataset(drive)
     for i in range(len(ds)):

@@ -507,10 +507,13 @@ def map_command(
                     progress=progress,
                     skip_bad_drives=skip_bad_drives,
                 )
-                # fleet_map wrote summary.json; the plausibility warnings join it here
+                # fleet_map wrote summary.json (with the build's own warnings, e.g. clocks
+                # that overlap); the plausibility warnings join them here
                 summary_path = fleet_folder.path / "summary.json"
                 fleet_summary = json.loads(summary_path.read_text(encoding="utf-8"))
-                fleet_summary["warnings"] = fleet_warnings
+                fleet_summary["warnings"] = fleet_warnings + list(
+                    fleet_summary.get("warnings", [])
+                )
                 atomic_write_text(summary_path, json.dumps(fleet_summary, indent=2) + "\n")
         except typer.Exit as exc:
             if exc.exit_code:
@@ -543,8 +546,8 @@ def map_command(
         except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
             raise _fail(error_text(exc)) from None
     # perception input warnings of the loader (e.g. probabilities stored as logits)
-    warnings = _dataset_warnings(ds)
-    for text in warnings:
+    perception_found = _dataset_warnings(ds)
+    for text in perception_found:
         typer.echo(f"warning: {dataset}: {text}", err=True)
 
     try:
@@ -561,8 +564,10 @@ def map_command(
         except (ValueError, FileNotFoundError, ImportError) as exc:
             folder.abandon()
             raise _fail(error_text(exc)) from None
-        # plausibility of the poses, timestamps and calibration: warnings, not errors
+        # plausibility of the poses, timestamps and calibration: warnings, not errors; each
+        # line of the summary names the drive, as in a multi-drive build
         warnings = drive_warnings(ds, pose_table, str(dataset))
+        warnings += [f"{dataset}: {text}" for text in perception_found]
 
         builder = MapBuilder.for_dataset(ds, cfg)  # the map on the drive's time_origin_s
         t0 = time.perf_counter()
@@ -593,15 +598,15 @@ def map_command(
         elapsed = time.perf_counter() - t0
         # perception warnings found in the loop (the first frame was not read before it),
         # then the association figures' own
-        for text in _dataset_warnings(ds)[len(warnings) :]:
+        for text in _dataset_warnings(ds)[len(perception_found) :]:
             typer.echo(f"warning: {dataset}: {text}", err=True)
-            warnings.append(text)
+            warnings.append(f"{dataset}: {text}")
         c = builder.counters
         empty_cause = empty_map_cause(c, cfg.association.max_range_m)
         low_share = _low_in_image_share(c.association)
         if low_share is not None:
             typer.echo(f"warning: {dataset}: {low_share}", err=True)
-            warnings.append(low_share)
+            warnings.append(f"{dataset}: {low_share}")
 
         panoptic_map = builder.final_map()
         chosen = cfg.mapping.method
@@ -611,7 +616,7 @@ def map_command(
         if panoptic_map.num_cells or empty_cause is None:
             empty_cause = None
         else:
-            warnings.append(f"the map has no observed cells: {empty_cause}")
+            warnings.append(f"{dataset}: the map has no observed cells: {empty_cause}")
         files.update(
             _write_map_images(
                 panoptic_map, run_dir, chosen, cfg.mapping.ros_export, empty_cause=empty_cause
@@ -650,7 +655,6 @@ def map_command(
             "files": {k: v.name for k, v in files.items()},
             "warnings": warnings,
         }
-        summary["warnings"] = warnings
         atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
         folder.complete()
         if scores is not None:
