@@ -511,9 +511,7 @@ def map_command(
                 # that overlap); the plausibility warnings join them here
                 summary_path = fleet_folder.path / "summary.json"
                 fleet_summary = json.loads(summary_path.read_text(encoding="utf-8"))
-                fleet_summary["warnings"] = fleet_warnings + list(
-                    fleet_summary.get("warnings", [])
-                )
+                fleet_summary["warnings"] = fleet_warnings + list(fleet_summary.get("warnings", []))
                 atomic_write_text(summary_path, json.dumps(fleet_summary, indent=2) + "\n")
         except typer.Exit as exc:
             if exc.exit_code:
