@@ -95,6 +95,13 @@ def test_low_overlap_threshold_is_the_filters_argument():
         assert info.status == "ok" and info.mean_overlap < 0.5
         counts.append(pf.stats.low_overlap_updates)
     assert counts == [1, 0]  # 0 counts none
+    # the configuration's threshold is the default
+    for low in (0.5, 0.0):
+        pf = ParticleFilter(ROAD, config().model_copy(update={"low_overlap_fraction": low}), rng=0)
+        pf.initialize_gaussian(start + SPIKE, 0.3, 0.02)
+        pf.update(local)
+        counts.append(pf.stats.low_overlap_updates)
+    assert counts == [1, 0, 1, 0]
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="low_overlap_fraction"):
             ParticleFilter(ROAD, config(), low_overlap_fraction=bad)

@@ -181,10 +181,11 @@ def test_drives_without_one_clock_are_warned_of_once(two_days, tmp_path):
     assert "0.000..1.900 s" in text and '"latest"' in text and "time_origin_s" in text
     assert "2 of them state no clock start" in text and "\n" not in text
     assert caught[0].filename == __file__  # points at the caller of build_map
-    # origins stated but overlapping (e.g. two cars at the same time): a softer note
+    # origins stated but overlapping (two cars at the same time): legitimate, no warning
     specs = [DriveSpec(str(p), time_origin_s=DAY1) for p in two_days]
-    with pytest.warns(ClockOverlapWarning, match="recorded at the same time"):
-        build_map(specs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ClockOverlapWarning)
+        assert build_map(specs).warnings == ()
     # the CLI: one warning line, and the same text in summary.json
     out = tmp_path / "run"
     args = ["map", *map(str, two_days), "--out", str(out), "--no-progress"]
@@ -306,3 +307,19 @@ def test_kitti_drive_of_shared_data_reads_its_clock(shared_dir, tmp_path):
     assert time_origin(ds) == pytest.approx(utc, abs=1e-6)
     assert ds.timestamps == pytest.approx([0.0, 1.103456789, 2.206913578], abs=1e-9)
     assert ds[1].timestamp == pytest.approx(1.103456789, abs=1e-9)
+
+
+def test_a_loaders_malformed_origin_is_a_clear_error(two_days, tmp_path, monkeypatch):
+    # a third-party loader may set anything: uplam map names it, without a traceback
+    init = FolderDataset.__init__
+
+    def with_bad_origin(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.time_origin_s = "yesterday"
+
+    monkeypatch.setattr(FolderDataset, "__init__", with_bad_origin)
+    out = tmp_path / "run"
+    run = CliRunner().invoke(app, ["map", str(two_days[0]), "--out", str(out), "--no-progress"])
+    assert run.exit_code == 2, run.output
+    assert "time_origin_s: expected seconds" in run.output
+    assert "Traceback" not in run.output and not out.exists()

@@ -460,7 +460,7 @@ def map_command(
     from tqdm import tqdm
 
     from uplam.config import ConfigError, load_config
-    from uplam.data.dataset import check_taxonomy, gt_map, gt_poses
+    from uplam.data.dataset import check_taxonomy, gt_map, gt_poses, time_origin
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.io import OutputFolderError, RunFolder, atomic_write_text
@@ -528,6 +528,8 @@ def map_command(
             check_device_name(device)
             ds = DataloaderRegistry.default().open(dataset, name=dataloader)
             check_taxonomy(ds, cfg.taxonomy(), str(dataset))
+            # checked here: a loader's malformed time_origin_s is a clear error, no traceback
+            origin = time_origin(ds)
             provider = resolve_perception(perception, device)
             check_taxonomy(provider, cfg.taxonomy(), f"--perception {perception}")
             kind, _ = parse_pose_spec(poses)
@@ -567,7 +569,7 @@ def map_command(
         warnings = drive_warnings(ds, pose_table, str(dataset))
         warnings += [f"{dataset}: {text}" for text in perception_found]
 
-        builder = MapBuilder.for_dataset(ds, cfg)  # the map on the drive's time_origin_s
+        builder = MapBuilder(cfg, time_origin_s=origin)  # the map on the drive's clock
         t0 = time.perf_counter()
         bar = tqdm(
             range(start, end),

@@ -93,6 +93,14 @@ class LocalizationConfig(ConfigModel):
     min_overlap: float = Field(
         0.0, ge=0, le=1, description="score 0 below this share of compared local cells"
     )
+    low_overlap_fraction: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="count updates whose weighted mean share of compared local cells is below "
+        "this (FilterStats.low_overlap_updates, a lost-track signal; 0 counts none; scores "
+        "unchanged)",
+    )
     top_fraction: float = Field(0.2, gt=0, le=1, description="estimate from the best particles")
     resampling: Literal["systematic", "multinomial", "stratified", "residual"] = "systematic"
     resample_ess_fraction: float = Field(

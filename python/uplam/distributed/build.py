@@ -546,8 +546,9 @@ class _Job:
 
     def clock_overlap(self, summaries: Sequence[PartialSummary]) -> str | None:
         """The warning's text when the map-time ranges (timestamps plus ``time_origin_s``) of
-        two drives overlap, else None. The chunks of one drive are one range: they share the
-        drive's clock, so their times legitimately interleave."""
+        two drives overlap and one of them states no origin, else None. The chunks of one
+        drive are one range: they share the drive's clock, so their times legitimately
+        interleave."""
         sources = {p.index: p.source for p in self.partitions}
         ranges: dict[int, tuple[float, float]] = {}
         unclocked: set[int] = set()
@@ -562,8 +563,11 @@ class _Job:
             lo, hi = float(stamps.min()) + shift, float(stamps.max()) + shift
             old = ranges.get(s.drive)
             ranges[s.drive] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+        # drives that all state where their clocks start and still overlap were recorded at
+        # the same time (two cars): "latest" is then right, and a warning would be noise
         drives = overlapping(ranges)
-        if not drives:
+        without = sum(d in unclocked for d in drives)
+        if not without:
             return None
         shown = ", ".join(
             f"{self.given_paths[self.drive_ids[d]]} {ranges[d][0]:.3f}..{ranges[d][1]:.3f} s"
@@ -574,13 +578,6 @@ class _Job:
             f"drives with overlapping map times ({shown}{more}): in a cell both observed, "
             '"latest" keeps the measurement with the larger map time'
         )
-        without = sum(d in unclocked for d in drives)
-        if not without:
-            # every origin stated: drives recorded at the same time overlap legitimately
-            return (
-                f"{head}, right for drives recorded at the same time; otherwise check their "
-                "time_origin_s"
-            )
         return (
             f"{head}, which is not the later drive's: {without} of them state no clock start, "
             "so their times are drive-relative; give each drive where its clock starts "

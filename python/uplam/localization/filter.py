@@ -64,14 +64,14 @@ logger = logging.getLogger(__name__)
 UpdateStatus = Literal["ok", "empty_local_map", "no_overlap", "degenerate"]
 OnInvalid = Literal["raise", "skip"]
 
-LOW_OVERLAP_FRACTION = 0.5
-"""Default ``low_overlap_fraction`` of :class:`ParticleFilter`: an update whose particles
-compare, in the weighted mean, less than half of the local map's cells with mapped cells is
-counted as ``low_overlap_updates``. Tracking inside the mapped area compares most of them
-(0.75-0.997 on a simulated 60-frame drive in its own map); the share drops when the filter has
-left the map (lost) or the vehicle has (an unmapped stretch, a local map reaching past the
-map's edge). A filter lost *inside* the map (a few meters off along a road) keeps a high
-overlap: there, only lower scores tell."""
+LOW_OVERLAP_FRACTION = LocalizationConfig().low_overlap_fraction
+"""Default ``localization.low_overlap_fraction`` (0.5): an update whose particles compare, in
+the weighted mean, less than half of the local map's cells with mapped cells is counted as
+``low_overlap_updates``. Tracking inside the mapped area compares most of them (0.75-0.997 on
+a simulated 60-frame drive in its own map); the share drops when the filter has left the map
+(lost) or the vehicle has (an unmapped stretch, a local map reaching past the map's edge). A
+filter lost *inside* the map (a few meters off along a road) keeps a high overlap: there, only
+lower scores tell."""
 
 
 @dataclass
@@ -134,7 +134,7 @@ class ParticleFilter:
     SPEC 4); rng: a ``numpy.random.Generator`` or an integer seed (default: ``config.seed``);
     low_overlap_fraction: an ``"ok"`` update whose weighted mean overlap
     (``UpdateInfo.mean_overlap``) is below it counts as ``stats.low_overlap_updates``
-    (default :data:`LOW_OVERLAP_FRACTION`, 0.5; 0 counts none). It only counts: the weights
+    (default: ``config.low_overlap_fraction``, 0.5; 0 counts none). It only counts: the weights
     are those of SPEC 4 whatever it is (``config.min_overlap`` is what changes the scores).
     Initialize with :meth:`initialize_gaussian` or :meth:`initialize_uniform` before stepping.
     ``last_update`` is the :class:`UpdateInfo` of the latest :meth:`update` (None before).
@@ -146,7 +146,7 @@ class ParticleFilter:
         config: LocalizationConfig | None = None,
         rng: np.random.Generator | int | None = None,
         *,
-        low_overlap_fraction: float = LOW_OVERLAP_FRACTION,
+        low_overlap_fraction: float | None = None,
     ) -> None:
         if not isinstance(global_map, (GlobalMap, WindowedGlobalMap)):
             raise ValueError(
@@ -159,7 +159,11 @@ class ParticleFilter:
                 f"got {type(config).__name__}"
             )
         self.config = config or LocalizationConfig()
-        low = float(low_overlap_fraction)
+        low = float(
+            self.config.low_overlap_fraction
+            if low_overlap_fraction is None
+            else low_overlap_fraction
+        )
         if not 0.0 <= low <= 1.0:  # also refuses NaN
             raise ValueError(f"low_overlap_fraction: must be in [0, 1], got {low_overlap_fraction}")
         self.low_overlap_fraction = low
