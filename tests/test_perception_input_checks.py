@@ -212,6 +212,25 @@ def test_shares_match_the_counts(simulated, tmp_path):
     assert summary["perception_pixels"] == {"non_finite": 0}
     assert f"{100 * in_image / in_front:.1f} % of the in-range points in front" in result.stdout
 
+    # a multi-drive build gives the same figures over its drives (here the drive twice)
+    copy = tmp_path / "copy"
+    shutil.copytree(simulated, copy)
+    (copy / "lidar" / "000000.bin").write_bytes(b"\0" * 16)  # another recording, one point
+    out = tmp_path / "fleet"
+    run = CliRunner().invoke(
+        app, ["map", str(simulated), str(copy), "--out", str(out), "--no-progress"]
+    )
+    assert run.exit_code == 0, run.output
+    fleet = json.loads((out / "summary.json").read_text())
+    f = fleet["points"]
+    in_front = f["total"] - f["non_finite"] - f["out_of_range"] - f["behind_cameras"]
+    in_image = f["void"] + f["associated"]
+    assert f["total"] > p["total"]
+    assert fleet["point_shares"]["in_image_of_in_front"] == pytest.approx(
+        in_image / in_front, abs=1e-6
+    )
+    assert fleet["perception_pixels"] == {"non_finite": 0}
+
 
 def _edit_meta(drive: Path, change) -> None:
     meta = json.loads((drive / "meta.json").read_text())

@@ -180,9 +180,11 @@ def fleet_map(
         _remove_stale,
         _write_map_images,
         _write_tables,
+        point_shares,
         window_summary,
     )
     from uplam.data.dataset import check_taxonomy
+    from uplam.mapping import AssociationCounts
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.distributed.build import ClockOverlapWarning, build_map, failed_part_way
@@ -338,6 +340,16 @@ def fleet_map(
         "blocks": result.blocks,
         "frames": result.counters.get("frames", 0),
         "points": result.counters,
+        # the normalized association figures of a single-drive summary, over all drives
+        "point_shares": point_shares(
+            AssociationCounts(
+                **{
+                    f.name: int(result.counters.get(f.name, 0))
+                    for f in dataclasses.fields(AssociationCounts)
+                }
+            )
+        ),
+        "perception_pixels": {"non_finite": int(result.counters.get("non_finite_pixels", 0))},
         "observed_cells": num_cells,
         "tiles": built.num_tiles,
         "landmarks": len(result.landmarks),
