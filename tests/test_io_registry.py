@@ -154,3 +154,35 @@ def test_perception_spec_resolution():
     frame = Frame(0, 0.0, np.zeros((0, 3), np.float32), Calibration(cams), perception={"left": per})
     with pytest.raises(ValueError, match="no precomputed perception of camera 'right'"):
         PrecomputedPerception()(frame)
+
+
+def test_a_complete_run_folder_says_what_produced_it(tmp_path, monkeypatch):
+    import json
+    import sys
+
+    from uplam import __version__, _core
+    from uplam.io import RunFolder
+
+    monkeypatch.setattr(sys, "argv", ["/usr/bin/uplam", "map", "drive", "--out", "x"])
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    folder = RunFolder.open(tmp_path / "out", tmp_path / "results")
+    folder.begin_writing("summary.json")
+    assert not (folder.path / "run.json").exists()
+    folder.complete()
+    record = json.loads((folder.path / "run.json").read_text())
+    assert record["command"] == ["uplam", "map", "drive", "--out", "x"]
+    assert record["uplam_version"] == __version__ and record["core_version"] == _core.__version__
+    assert record["threads"]["OMP_NUM_THREADS"] == "3"
+    started = datetime.fromisoformat(record["started_utc"])
+    finished = datetime.fromisoformat(record["finished_utc"])
+    assert started.utcoffset() is not None and started <= finished
+    assert record["elapsed_s"] >= 0
+    # a rerun into the folder removes the earlier run's record before its first file, so a
+    # run stopped part way leaves none
+    again = RunFolder.open(tmp_path / "out", tmp_path / "results")
+    again.begin_writing("summary.json")
+    assert not (folder.path / "run.json").exists()
+    # a new results/<timestamp>/ run gets one too, and becomes latest only then
+    run = RunFolder.open(None, tmp_path / "results")
+    run.complete()
+    assert (tmp_path / "results" / "latest" / "run.json").is_file()

@@ -184,12 +184,13 @@ def fleet_map(
         window_summary,
     )
     from uplam.data.dataset import check_taxonomy
-    from uplam.mapping import AssociationCounts
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.distributed.build import ClockOverlapWarning, build_map, failed_part_way
     from uplam.distributed.drives import DriveSpec
     from uplam.io import atomic_write_text
+    from uplam.io.results import RUN_RECORD
+    from uplam.mapping import AssociationCounts
     from uplam.perception.providers import resolve_perception
 
     if workers is not None and scheduler is None:
@@ -271,7 +272,7 @@ def fleet_map(
                 )
             # before the folder's first new file: an earlier run's summary (and a single-drive
             # run's metrics.json, which this build does not write) would describe other files
-            for marker in ("summary.json", "metrics.json"):
+            for marker in ("summary.json", "metrics.json", RUN_RECORD):
                 (run_dir / marker).unlink(missing_ok=True)
             if final_path is not None and store_path is not None:
                 _put_in_place(Path(store_path), final_path)

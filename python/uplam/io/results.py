@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import platform
 import shutil
-from dataclasses import dataclass
-from datetime import datetime
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 from uplam.io.atomic import atomic_write_text
@@ -183,6 +187,40 @@ def follow_latest(path: str | Path) -> Path:
     return target if _run_key(name) is not None and target.is_dir() else p
 
 
+RUN_RECORD = "run.json"
+"""The file of a complete run folder that says what produced it (:func:`run_record`)."""
+
+
+def run_record(folder: RunFolder) -> dict[str, object]:
+    """What produced a run folder, for someone who finds it months later: the command line,
+    the uplam and compiled-core versions, Python and the platform, the thread settings that
+    can change results (docs/perception-network.md), and when it ran (UTC, ISO 8601)."""
+    from uplam import __version__
+
+    try:
+        from uplam import _core
+
+        core: str | None = str(_core.__version__)
+    except ImportError:  # the record of a run must not fail on a broken extension
+        core = None
+    finished = datetime.now(timezone.utc)
+    return {
+        "command": [Path(sys.argv[0]).name, *sys.argv[1:]] if sys.argv else [],
+        "uplam_version": __version__,
+        "core_version": core,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "threads": {
+            name: os.environ.get(name)
+            for name in ("RAYON_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+        },
+        "started_utc": folder.started_utc.isoformat(timespec="seconds"),
+        "finished_utc": finished.isoformat(timespec="seconds"),
+        "elapsed_s": round(time.monotonic() - folder.started_monotonic, 3),
+    }
+
+
 @dataclass(frozen=True)
 class RunFolder:
     """The output folder of one command run and what the command created for it, so that a
@@ -194,6 +232,8 @@ class RunFolder:
     path: Path
     created_from: Path | None  # outermost folder this run created; None: ``path`` existed
     new_run: bool = False  # a results/<timestamp>/ folder, linked as latest when complete
+    started_utc: datetime = field(default_factory=lambda: datetime.now(timezone.utc))
+    started_monotonic: float = field(default_factory=time.monotonic)
 
     @classmethod
     def open(cls, out: str | Path | None, results_root: str | Path) -> RunFolder:
@@ -210,11 +250,13 @@ class RunFolder:
         folder wrote last to say it was complete (``summary.json``, ``metrics.json``), so that
         a run stopped while it replaces the other files leaves no summary of files it did not
         write. Each file itself is replaced atomically."""
-        for name in markers:
+        for name in (*markers, RUN_RECORD):
             (self.path / name).unlink(missing_ok=True)
 
     def complete(self) -> None:
-        """The run wrote everything: a new run folder becomes ``latest``."""
+        """The run wrote everything: :data:`RUN_RECORD` (what produced the folder) is
+        written, and a new run folder becomes ``latest``."""
+        atomic_write_text(self.path / RUN_RECORD, json.dumps(run_record(self), indent=2) + "\n")
         if self.new_run:
             update_latest_link(self.path.parent, self.path)
 
