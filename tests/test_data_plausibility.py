@@ -261,7 +261,27 @@ def test_uplam_localize_warns_and_records_the_findings(written, tmp_path):
     args += ["--no-progress", "--set", "localization.init_offset=[0, 0, 0.6]"]
     r = CliRunner().invoke(app, ["localize", str(written), *args])
     assert r.exit_code == 0, r.output
-    lines = [x for x in r.stderr.splitlines() if x.startswith("warning: ")]
+    # the configuration's finding; the 34 deg offset also makes the filter note that it
+    # compares few mapped cells at first (a warning of its own, after the run)
+    lines = [x for x in r.stderr.splitlines() if x.startswith("warning: localization.")]
     assert len(lines) == 1 and lines[0].startswith("warning: localization.init_offset: ")
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["warnings"] == [lines[0].removeprefix("warning: ")]
+    assert metrics["warnings"][0] == lines[0].removeprefix("warning: ")
+
+
+def test_uplam_localize_prints_the_filters_notes_once_and_records_them(written, tmp_path):
+    # a threshold of 1 counts every update whose particles miss any mapped cell: the
+    # lost-track note comes, in the command's own format, and lands in metrics.json
+    out = tmp_path / "loc"
+    args = ["--map", "ground-truth", "--out", str(out), "--particles", "10", "--seeds", "2"]
+    args += ["--no-progress", "--set", "localization.low_overlap_fraction=1.0"]
+    r = CliRunner().invoke(app, ["localize", str(written), *args])
+    assert r.exit_code == 0, r.output
+    notes = [x for x in r.stderr.splitlines() if "mapped" in x and x.startswith("warning: ")]
+    assert notes and all(x.startswith(f"warning: {written}: ") for x in notes)
+    assert "WARNING" not in r.stderr  # not also through the last-resort handler
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [x.removeprefix("warning: ") for x in notes] == [
+        w for w in metrics["warnings"] if "mapped" in w
+    ]
+    assert all(s["stats"]["low_overlap_updates"] > 0 for s in metrics["per_seed"].values())

@@ -193,7 +193,9 @@ def test_drives_without_one_clock_are_warned_of_once(two_days, tmp_path):
     run = CliRunner().invoke(app, args)
     assert run.exit_code == 0, run.output
     lines = [line for line in run.output.splitlines() if "overlapping map times" in line]
-    assert len(lines) == 1 and lines[0].startswith("warning: drives with overlapping map times")
+    assert len(lines) == 1 and lines[0].startswith(
+        "warning: drives over one area with overlapping map times"
+    )
     assert json.loads((out / "summary.json").read_text())["warnings"] == [text]
 
 
@@ -323,3 +325,52 @@ def test_a_loaders_malformed_origin_is_a_clear_error(two_days, tmp_path, monkeyp
     assert run.exit_code == 2, run.output
     assert "time_origin_s: expected seconds" in run.output
     assert "Traceback" not in run.output and not out.exists()
+
+
+def test_overlap_in_time_and_area_matches_all_pairs():
+    rng = np.random.default_rng(7)
+    for _ in range(60):
+        n = int(rng.integers(0, 12))
+        lo = rng.integers(0, 6, n).astype(float)
+        ranges = {k: (lo[k], lo[k] + rng.integers(0, 3)) for k in range(n)}
+        boxes = {}
+        for k in range(n):
+            if rng.random() < 0.9:  # some drives observed nothing
+                x, y = rng.integers(-5, 5, 2)
+                boxes[k] = (
+                    int(x),
+                    int(y),
+                    int(x + rng.integers(0, 3)),
+                    int(y + rng.integers(0, 3)),
+                )
+
+        def meet(a, b):
+            (la, ha), (lb, hb) = ranges[a], ranges[b]
+            ba, bb = boxes[a], boxes[b]
+            return (
+                la <= hb
+                and lb <= ha
+                and ba[0] <= bb[2]
+                and bb[0] <= ba[2]
+                and ba[1] <= bb[3]
+                and bb[1] <= ba[3]
+            )
+
+        brute = sorted(a for a in boxes if any(meet(a, b) for b in boxes if b != a))
+        assert overlapping(ranges, boxes) == brute
+
+
+def test_drives_over_other_areas_are_not_warned_of(two_days, tmp_path):
+    # the same two recordings, the second moved 5 km east: no cell in common, no warning
+    far = tmp_path / "far"
+    shutil.copytree(two_days[1], far)
+    poses = (
+        np.loadtxt(far / "poses.txt").reshape(-1, 3, 4) if (far / "poses.txt").exists() else None
+    )
+    if poses is None:
+        pytest.skip("the fixture's drive has no poses.txt")
+    poses[:, 0, 3] += 5000.0
+    np.savetxt(far / "poses.txt", poses.reshape(-1, 12))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ClockOverlapWarning)
+        assert build_map([str(two_days[0]), str(far)]).warnings == ()

@@ -160,16 +160,20 @@ def localize(
         raise refused(exc) from None
     warnings = _plausibility_warnings(ds, reference, str(dataset), cfg)
     try:
-        runs = localizer.run(
-            ds,
-            seeds=cfg.evaluation.seeds,
-            odometry=increments,
-            reference_poses=reference,
-            progress=progress,
-        )
+        with _FilterNotes() as notes:
+            runs = localizer.run(
+                ds,
+                seeds=cfg.evaluation.seeds,
+                odometry=increments,
+                reference_poses=reference,
+                progress=progress,
+            )
     except (FileNotFoundError, KeyError, ValueError, ImportError) as exc:
         typer.echo(f"error: {error_text(exc)}", err=True)
         raise typer.Exit(code=1) from None
+    for text in notes.lines(len(cfg.evaluation.seeds)):
+        typer.echo(f"warning: {dataset}: {text}", err=True)
+        warnings.append(f"{dataset}: {text}")
 
     try:
         folder = RunFolder.open(out, cfg.run.results_dir)
@@ -270,6 +274,38 @@ _TABLE_ERRORS = (
     ("rmse", "translational", "RMSE trans"),
     ("rmse", "yaw", "RMSE yaw"),
 )
+
+
+class _FilterNotes(logging.Handler):
+    """The particle filters' logged warnings (a lost-track figure, empty local maps, ...)
+    while ``uplam localize`` runs, so that it prints them in its own ``warning: DRIVE: ...``
+    format, once for all seeds, and lists them in metrics.json. Attached to the
+    ``uplam.localization`` logger, it also keeps them off Python's last-resort handler;
+    handlers the user configured still receive them."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+    def __enter__(self) -> _FilterNotes:
+        logging.getLogger("uplam.localization").addHandler(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        logging.getLogger("uplam.localization").removeHandler(self)
+
+    def lines(self, seeds: int) -> list[str]:
+        """The distinct messages in order, each with how many of the seeds' filters gave it."""
+        counts: dict[str, int] = {}
+        for text in self.messages:
+            counts[text] = counts.get(text, 0) + 1
+        return [
+            text if seeds == 1 else f"{text} ({n} of the {seeds} seeds' filters)"
+            for text, n in counts.items()
+        ]
 
 
 def _plausibility_warnings(

@@ -551,11 +551,12 @@ class _Job:
         interleave."""
         sources = {p.index: p.source for p in self.partitions}
         ranges: dict[int, tuple[float, float]] = {}
+        boxes: dict[int, tuple[int, int, int, int]] = {}
         unclocked: set[int] = set()
         for s in summaries:
             stamps = s.reports["timestamp"]
-            if not stamps.size:
-                continue
+            if not stamps.size or s.tile_bounds is None:
+                continue  # no observed cell: nothing "latest" could get wrong
             origin = sources[s.partition].time_origin_s
             if origin is None:
                 unclocked.add(s.drive)
@@ -563,9 +564,13 @@ class _Job:
             lo, hi = float(stamps.min()) + shift, float(stamps.max()) + shift
             old = ranges.get(s.drive)
             ranges[s.drive] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+            box = boxes.get(s.drive)
+            t = s.tile_bounds
+            boxes[s.drive] = t if box is None else _box_union(box, t)
         # drives that all state where their clocks start and still overlap were recorded at
-        # the same time (two cars): "latest" is then right, and a warning would be noise
-        drives = overlapping(ranges)
+        # the same time (two cars): "latest" is then right, and a warning would be noise;
+        # drives whose observed tiles lie apart (other towns) share no cell to get wrong
+        drives = overlapping(ranges, boxes)
         without = sum(d in unclocked for d in drives)
         if not without:
             return None
@@ -574,15 +579,10 @@ class _Job:
             for d in drives[:4]
         )
         more = f" and {len(drives) - 4} more" if len(drives) > 4 else ""
-        head = (
-            f"drives with overlapping map times ({shown}{more}): in a cell both observed, "
-            '"latest" keeps the measurement with the larger map time'
-        )
         return (
-            f"{head}, which is not the later drive's: {without} of them state no clock start, "
-            "so their times are drive-relative; give each drive where its clock starts "
-            "(time_origin_s: a drive folder's meta.json key, KITTI's timestamps.txt, "
-            "DriveSpec(time_origin_s=...))"
+            f"drives over one area with overlapping map times ({shown}{more}): "
+            f'"latest" keeps per cell the larger time, not the later drive\'s, as {without} of '
+            "them state no clock start (time_origin_s; docs/scaling.md)"
         )
 
     def leave_out_failed(
@@ -606,9 +606,22 @@ class _Job:
         return kept
 
 
-def overlapping(ranges: dict[int, tuple[float, float]]) -> list[int]:
-    """The keys of the closed intervals ``(lo, hi)`` that overlap another one, sorted;
-    O(n log n) (a sweep in order of ``lo``, each interval marked at most once)."""
+def _box_union(
+    a: tuple[int, int, int, int], b: tuple[int, int, int, int]
+) -> tuple[int, int, int, int]:
+    return (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+
+
+def overlapping(
+    ranges: dict[int, tuple[float, float]],
+    boxes: dict[int, tuple[int, int, int, int]] | None = None,
+) -> list[int]:
+    """The keys of the closed intervals ``(lo, hi)`` that overlap another one, sorted. With
+    ``boxes`` (per key (x0, y0, x1, y1), inclusive; keys without one never overlap) a pair
+    counts only when its boxes intersect too."""
+    if boxes is not None:
+        return _overlapping_in_time_and_area(ranges, boxes)
+    # O(n log n): a sweep in order of ``lo``, each interval marked at most once
     order = sorted(ranges, key=lambda k: ranges[k])
     marked: set[int] = set()
     ends: list[tuple[float, int]] = []  # heap of (hi, key) of the intervals begun so far
@@ -625,6 +638,36 @@ def overlapping(ranges: dict[int, tuple[float, float]]) -> list[int]:
         if key not in marked:
             unmarked.append(key)
     return sorted(marked)
+
+
+def _overlapping_in_time_and_area(
+    ranges: dict[int, tuple[float, float]], boxes: dict[int, tuple[int, int, int, int]]
+) -> list[int]:
+    """:func:`overlapping` with boxes: in order of ``lo``, each key against the earlier keys
+    whose intervals are still open, vectorized (a quadratic worst case when all intervals
+    overlap, e.g. 10,000 drives whose clocks all start at 0: about 0.5 s)."""
+    keys = sorted((k for k in ranges if k in boxes), key=lambda k: ranges[k])
+    if len(keys) < 2:
+        return []
+    lo = np.array([ranges[k][0] for k in keys])
+    hi = np.array([ranges[k][1] for k in keys])
+    box = np.array([boxes[k] for k in keys], dtype=np.int64)
+    marked = np.zeros(len(keys), dtype=bool)
+    for i in range(1, len(keys)):
+        earlier = np.flatnonzero(hi[:i] >= lo[i])  # lo[j] <= lo[i] by the order
+        if not earlier.size:
+            continue
+        b = box[earlier]
+        hit = earlier[
+            (b[:, 0] <= box[i, 2])
+            & (box[i, 0] <= b[:, 2])
+            & (b[:, 1] <= box[i, 3])
+            & (box[i, 1] <= b[:, 3])
+        ]
+        if hit.size:
+            marked[i] = True
+            marked[hit] = True
+    return sorted(k for k, m in zip(keys, marked, strict=True) if m)
 
 
 def _assemble(
