@@ -645,7 +645,7 @@ def _overlapping_in_time_and_area(
 ) -> list[int]:
     """:func:`overlapping` with boxes: in order of ``lo``, each key against the earlier keys
     whose intervals are still open, vectorized (a quadratic worst case when all intervals
-    overlap, e.g. 10,000 drives whose clocks all start at 0: about 0.5 s)."""
+    overlap, e.g. 10,000 drives whose clocks all start at 0: 1.3 s on 2 busy cores)."""
     keys = sorted((k for k in ranges if k in boxes), key=lambda k: ranges[k])
     if len(keys) < 2:
         return []
