@@ -28,6 +28,10 @@ STILL_STEP_M = 0.05
 odometry jitter (KISS-ICP on a car waiting at a light moves a few cm in any direction)."""
 STILL_SPEED_MPS = 1.0
 """With usable timestamps, a step slower than this (m/s) counts as standing still too."""
+STILL_STEP_UNTIMED_M = 0.1
+"""Without usable timestamps, a step shorter than this (m) is standing still: STILL_SPEED_MPS
+at 10 Hz. (KISS-ICP on the KITTI car waiting at a light jitters up to 0.08 m per frame, 0.77 m/s:
+STILL_STEP_M alone left a long wait close to the forward-share threshold.)"""
 MIN_MOVING_STEPS = 10
 """The direction of travel is judged only from at least this many moving steps."""
 FORWARD_COS = 0.7
@@ -65,7 +69,8 @@ class Finding:
 class PoseFigures:
     """What :func:`measure_poses` measured (None where it could not).
 
-    moving_steps: steps longer than STILL_STEP_M (and faster than STILL_SPEED_MPS);
+    moving_steps: steps longer than STILL_STEP_M and faster than STILL_SPEED_MPS (without
+        usable timestamps: longer than STILL_STEP_UNTIMED_M);
     forward: median over the moving steps of t_x / |t|, the step in the previous vehicle frame;
     forward_share: share of the moving steps with t_x / |t| >= FORWARD_COS;
     speed_mps: median speed of the moving steps (None without usable timestamps);
@@ -120,12 +125,13 @@ def measure_poses(poses: np.ndarray, timestamps: np.ndarray | None = None) -> Po
     delta = arr[1:, :3, 3] - arr[:-1, :3, 3]
     local = np.einsum("nji,nj->ni", arr[:-1, :3, :3], delta)
     length = np.linalg.norm(local, axis=1)
-    moving = length > STILL_STEP_M
     t = _usable_timestamps(timestamps, arr.shape[0])
     speed = None
     if t is not None:
         speed = length / np.diff(t)
-        moving &= speed > STILL_SPEED_MPS
+        moving = (length > STILL_STEP_M) & (speed > STILL_SPEED_MPS)
+    else:
+        moving = length > STILL_STEP_UNTIMED_M
     count = int(moving.sum())
     if count == 0:
         return PoseFigures(0, None, None, None, None, up)
