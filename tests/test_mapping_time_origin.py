@@ -344,7 +344,7 @@ def test_overlap_in_time_and_area_matches_all_pairs():
                     int(y + rng.integers(0, 3)),
                 )
 
-        def meet(a, b):
+        def meet(a, b, ranges=ranges, boxes=boxes):
             (la, ha), (lb, hb) = ranges[a], ranges[b]
             ba, bb = boxes[a], boxes[b]
             return (
