@@ -12,6 +12,7 @@ import math
 from pydantic import Field, field_validator, model_validator
 
 from uplam.config.base import ConfigModel
+from uplam.data.calibration import name_problem
 
 
 class TownConfig(ConfigModel):
@@ -164,6 +165,16 @@ class CameraSimConfig(ConfigModel):
     exposure_jitter: float = Field(
         0.12, ge=0.0, le=1.0, description="per-frame log-gain sigma (auto-exposure)"
     )
+
+    @field_validator("name")
+    @classmethod
+    def _folder_name(cls, value: str) -> str:
+        # the drive's images/<name>/ and perception/<name>/ folders: refused here, before
+        # anything is simulated, rather than when the first frame is written
+        problem = name_problem(value)
+        if problem is not None:
+            raise ValueError(problem)
+        return value
 
 
 class PerceptionSimConfig(ConfigModel):

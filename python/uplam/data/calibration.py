@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -10,6 +11,36 @@ import numpy as np
 
 from uplam import _core
 from uplam._validation import as_array, as_pose, readonly
+
+# A camera name is a folder name inside a drive (images/<camera>/, perception/<camera>/, ...):
+# one plain path component, so that a name read from a shared drive or a config cannot point
+# outside it ('..', '/', an absolute path) nor mean different folders on different systems.
+MAX_NAME_LENGTH = 64
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_.\-]+", re.ASCII)
+SAFE_NAME_RULE = (
+    f"1 to {MAX_NAME_LENGTH} of the characters A-Z a-z 0-9 _ - . (it names a folder), "
+    "not '.' or '..'"
+)
+
+
+def name_problem(value: object) -> str | None:
+    """Why ``value`` cannot name a folder inside a drive, or None when it can: a str of 1 to
+    64 ASCII letters, digits, ``_``, ``-`` or ``.``, not ``.`` or ``..`` (so no ``/``,
+    ``\\``, NUL, absolute path)."""
+    if not isinstance(value, str):
+        return f"expected a name (text), got {type(value).__name__}"
+    if len(value) > MAX_NAME_LENGTH or value in (".", "..") or not _SAFE_NAME.fullmatch(value):
+        shown = repr(value) if len(value) <= 80 else repr(value[:80]) + f"... ({len(value)} chars)"
+        return f"{shown} is not a usable name; expected {SAFE_NAME_RULE}"
+    return None
+
+
+def safe_name(value: object, field: str) -> str:
+    """``value`` if :func:`name_problem` finds none, else ValueError naming ``field``."""
+    problem = name_problem(value)
+    if problem is not None:
+        raise ValueError(f"{field}: {problem}")
+    return str(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -27,9 +58,17 @@ class CameraCalibration:
     T_cam_lidar: np.ndarray
 
     def __post_init__(self) -> None:
+        safe_name(self.name, "camera name")
         K = as_array(self.intrinsics, f"{self.name}.intrinsics", (3, 3), np.float64, copy=True)
         if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"{self.name}.intrinsics: focal lengths must be finite and > 0")
+        # a pinhole K: depth is the third row's product, so any other third row (0 0 -1,
+        # 0 0 0) turns depths and pixels into garbage; skew K[0, 1] is projected right
+        if K[1, 0] != 0.0 or K[2, 0] != 0.0 or K[2, 1] != 0.0 or K[2, 2] != 1.0:
+            raise ValueError(
+                f"{self.name}.intrinsics: expected a pinhole K [[fx, s, cx], [0, fy, cy], "
+                f"[0, 0, 1]] (third row exactly 0 0 1), got {K.tolist()}"
+            )
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(
                 f"{self.name}: image size must be positive, got {self.width}x{self.height}"
@@ -70,7 +109,7 @@ class CameraCalibration:
     def from_dict(cls, data: Mapping[str, Any]) -> CameraCalibration:
         try:
             return cls(
-                name=str(data["name"]),
+                name=data["name"],
                 intrinsics=np.asarray(data["intrinsics"], dtype=np.float64),
                 width=_whole_number(data["width"], "width"),
                 height=_whole_number(data["height"], "height"),
