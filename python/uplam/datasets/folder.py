@@ -30,6 +30,7 @@ import io
 import json
 import logging
 import shutil
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -135,6 +136,44 @@ def _taxonomy_from_json(data: Any, source: Path) -> ClassTaxonomy:
         return ClassTaxonomy.from_records(data)
     except (KeyError, TypeError, ValueError) as exc:
         raise DriveFormatError(f"{source}: invalid taxonomy ({exc})") from exc
+
+
+class _RepeatedKeyError(ValueError):
+    """A JSON object names one key twice."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's pairs as a dict, refusing a key given twice (json keeps the last one
+    silently, so an edited meta.json could mean either value)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _RepeatedKeyError(f"key {key!r} is given twice")
+        out[key] = value
+    return out
+
+
+def read_meta_json(path: Path) -> Any:
+    """The parsed ``meta.json`` at ``path``: DriveFormatError naming the file for text that is
+    not JSON, nested too deeply, holds an integer of more digits than Python converts, or
+    names a key twice in one object. OSError (a missing file included) is left to the caller."""
+    text = path.read_bytes()
+    try:
+        return json.loads(text.decode("utf-8"), object_pairs_hook=_unique_keys)
+    except UnicodeDecodeError as exc:
+        raise DriveFormatError(f"{path}: not valid JSON (not UTF-8 text: {exc.reason})") from None
+    except _RepeatedKeyError as exc:
+        raise DriveFormatError(f"{path}: {exc} (each key once per object)") from None
+    except RecursionError:
+        raise DriveFormatError(f"{path}: not valid JSON (nested too deeply)") from None
+    except json.JSONDecodeError as exc:
+        raise DriveFormatError(f"{path}: not valid JSON ({exc})") from None
+    except ValueError:
+        # int(): a literal of more than sys.get_int_max_str_digits() digits
+        raise DriveFormatError(
+            f"{path}: not valid JSON (an integer of more than {sys.get_int_max_str_digits()} "
+            "digits)"
+        ) from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,8 +635,8 @@ class FolderDataset:
         if not meta.is_file():
             return is_unfinished_drive(path)
         try:
-            data = json.loads(meta.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            data = read_meta_json(meta)
+        except (OSError, DriveFormatError):
             return (Path(path) / "lidar").is_dir()
         if not isinstance(data, dict):
             return (Path(path) / "lidar").is_dir()
@@ -610,7 +649,7 @@ class FolderDataset:
         if not self.path.is_dir():
             raise DriveFormatError(f"{self.path}: not a folder")
         try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            meta = read_meta_json(meta_path)
         except FileNotFoundError:
             if is_unfinished_drive(self.path):
                 raise DriveFormatError(
@@ -620,8 +659,8 @@ class FolderDataset:
             raise DriveFormatError(
                 f"{meta_path}: file is missing (not an uplam drive, or an unfinished write)"
             ) from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-            raise DriveFormatError(f"{meta_path}: not valid JSON ({exc})") from exc
+        except OSError as exc:
+            raise DriveFormatError(f"{meta_path}: cannot read ({exc.strerror or exc})") from exc
         if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
             raise DriveFormatError(f"{meta_path}: 'format' must be {FORMAT_NAME!r}")
         version = meta.get("version")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -168,8 +169,16 @@ def read_header(path: str | Path) -> dict[str, Any]:
         raise MapFormatError(f"{p}: not a readable map file, truncated or corrupt ({exc})") from exc
     try:
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except RecursionError:
+        raise MapFormatError(f"{p}: {HEADER_NAME} is not valid JSON (nested too deeply)") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MapFormatError(f"{p}: {HEADER_NAME} is not valid JSON ({exc})") from exc
+    except ValueError:
+        # int(): a literal of more than sys.get_int_max_str_digits() digits
+        raise MapFormatError(
+            f"{p}: {HEADER_NAME} is not valid JSON (an integer of more than "
+            f"{sys.get_int_max_str_digits()} digits)"
+        ) from None
     if not isinstance(header, dict) or header.get("format") != MAP_FORMAT:
         raise MapFormatError(f"{p}: not a {MAP_FORMAT} file")
     version = header.get("version")
