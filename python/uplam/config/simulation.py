@@ -152,7 +152,9 @@ class LidarSimConfig(ConfigModel):
 class CameraSimConfig(ConfigModel):
     """Front pinhole camera (KITTI-like geometry at about half resolution)."""
 
-    name: str = Field("front", min_length=1)
+    name: str = Field(
+        "front", description="camera folder name in the drive: A-Z a-z 0-9 _ - ., 1 to 64"
+    )
     width: int = Field(640, ge=16, le=4096, description="KITTI 1242 px halved, rounded to 32")
     height: int = Field(192, ge=16, le=4096, description="KITTI 375 px halved, rounded to 32")
     focal_px: float = Field(360.0, gt=0.0, description="KITTI 721 px halved: ~83 deg wide")
