@@ -10,7 +10,8 @@ Layout (format ``uplam-panoptic-map``, version 1; full description in docs/map-f
   tile sorted by (iy, ix) — one contiguous block per tile, ready for a chunked store.
 - ``landmarks/*.npy``: ids, class ids, point sums, point counts, observations, centers.
 
-Arrays are read with ``numpy.load(..., allow_pickle=False)``; nothing is pickled. Writing is
+Arrays are read without pickle, each member's ``.npy`` header checked against the JSON
+header's counts before its array is allocated, small arrays (the tile index) first. Writing is
 atomic (temporary file + rename): an interrupted save leaves the previous file intact. Reading
 checks format, version, dtypes, shapes and every cell value and raises :class:`MapFormatError`
 on anything wrong, including a truncated or corrupt archive.
@@ -30,7 +31,7 @@ import numpy as np
 from uplam import __version__
 from uplam.classes import ClassTaxonomy
 from uplam.io.atomic import atomic_write
-from uplam.io.npz import NPZ_READ_ERRORS, NpzError, check_readable, read_npz
+from uplam.io.npz import NPZ_READ_ERRORS, MemberSpec, NpzError, check_readable, read_npz
 from uplam.mapping.landmarks import LandmarkData
 from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
 from uplam.mapping.quantization import (
@@ -262,25 +263,51 @@ def load_map(path: str | Path) -> PanopticMap:
                 f"{p}: header lists array {name} as {specs.get(name)!r}, expected "
                 f"{{'dtype': {dtype!r}, 'shape': {list(shape)}}}"
             )
+    # every tile holds at least one cell (and at most tile_size^2, checked on tiles/offsets
+    # before the cell arrays are decoded)
+    if not 0 <= n_tiles <= m or n_lm < 0:
+        raise MapFormatError(
+            f"{p}: header says {m} cells in {n_tiles} tiles and {n_lm} landmarks (each tile "
+            "holds at least one cell; no count is negative)"
+        )
     needed = {
         name: np.dtype(dtype).itemsize * math.prod(shape)
         for name, (dtype, shape) in expected.items()
     }
-    try:
-        arrays = read_npz(p, expected, min_bytes=needed)
-    except NpzError as exc:
-        raise MapFormatError(str(exc)) from exc
-    for name, (dtype, shape) in expected.items():
-        if name not in arrays:
-            raise MapFormatError(f"{p}: array {name} is missing")
-        arr = arrays[name]
-        if arr.dtype.str != dtype or arr.shape != shape:
-            raise MapFormatError(
-                f"{p}: array {name} has dtype {arr.dtype.str} shape {arr.shape}, "
-                f"expected {dtype} {shape}"
+    # each member's .npy header must declare exactly what the JSON header lists (so its decoded
+    # size is the budget the header's counts give), and the arrays are decoded small first:
+    # the tile index, then the cell coordinates, then the K-wide cell arrays, each stage
+    # checked before the next is allocated
+    specs_of = {
+        name: MemberSpec(shape=shape, dtype=dtype, max_bytes=needed[name])
+        for name, (dtype, shape) in expected.items()
+    }
+    stages = (
+        ("tiles/coords", "tiles/offsets"),
+        ("cells/ix", "cells/iy"),
+        tuple(
+            name
+            for name in expected
+            if not name.startswith("tiles/") and name not in ("cells/ix", "cells/iy")
+        ),
+    )
+    arrays: dict[str, np.ndarray] = {}
+    for number, stage in enumerate(stages):
+        try:
+            # the ZIP directory's sizes of all members are checked with the first stage
+            arrays.update(
+                read_npz(p, stage, min_bytes=needed if number == 0 else None, expect=specs_of)
             )
+        except NpzError as exc:
+            raise MapFormatError(str(exc)) from exc
+        missing = [name for name in stage if name not in arrays]
+        if missing:
+            raise MapFormatError(f"{p}: array {missing[0]} is missing")
+        if number == 0:
+            _check_tile_index(p, arrays["tiles/coords"], arrays["tiles/offsets"], tile_size, m)
+        elif number == 1:
+            _check_cell_tiles(p, arrays, tile_size)
 
-    _check_tiles(p, arrays, tile_size, m)
     raw = RawCells(**{name: arrays[f"cells/{name}"] for name in RAW_FIELDS})
     try:
         landmarks = LandmarkData(
@@ -306,12 +333,27 @@ def load_map(path: str | Path) -> PanopticMap:
         raise MapFormatError(f"{p}: invalid content ({exc})") from exc
 
 
-def _check_tiles(p: Path, arrays: dict[str, np.ndarray], tile_size: int, m: int) -> None:
-    offsets = arrays["tiles/offsets"]
-    coords = arrays["tiles/coords"]
-    if offsets[0] != 0 or offsets[-1] != m or (m > 0 and np.any(np.diff(offsets) <= 0)):
+def _check_tile_index(
+    p: Path, coords: np.ndarray, offsets: np.ndarray, tile_size: int, m: int
+) -> None:
+    """The tile index partitions the ``m`` cells into tiles of at most tile_size^2 cells,
+    sorted by (ty, tx) without repeats (checked before the cell arrays are decoded)."""
+    sizes = np.diff(offsets)
+    if offsets[0] != 0 or offsets[-1] != m or (m > 0 and np.any(sizes <= 0)):
         raise MapFormatError(f"{p}: tiles/offsets do not partition the {m} cells")
-    if m == 0:
+    if np.any(sizes > tile_size**2):
+        raise MapFormatError(
+            f"{p}: tiles/offsets give a tile more than {tile_size} x {tile_size} cells"
+        )
+    tx, ty = coords[:, 0], coords[:, 1]
+    if np.any((ty[1:] < ty[:-1]) | ((ty[1:] == ty[:-1]) & (tx[1:] <= tx[:-1]))):
+        raise MapFormatError(f"{p}: tiles/coords are not sorted by (ty, tx) without repeats")
+
+
+def _check_cell_tiles(p: Path, arrays: dict[str, np.ndarray], tile_size: int) -> None:
+    """Every cell lies in the tile tiles/offsets assigns it to, sorted by (iy, ix) within it."""
+    offsets, coords = arrays["tiles/offsets"], arrays["tiles/coords"]
+    if offsets[-1] == 0:
         return
     tile_of_row = np.repeat(np.arange(coords.shape[0]), np.diff(offsets))
     ix, iy = arrays["cells/ix"], arrays["cells/iy"]
@@ -320,9 +362,6 @@ def _check_tiles(p: Path, arrays: dict[str, np.ndarray], tile_size: int, m: int)
         and np.array_equal(np.floor_divide(iy, tile_size), coords[tile_of_row, 1])
     ):
         raise MapFormatError(f"{p}: cells are not in the tiles tiles/offsets assigns them to")
-    tx, ty = coords[:, 0], coords[:, 1]
-    if np.any((ty[1:] < ty[:-1]) | ((ty[1:] == ty[:-1]) & (tx[1:] <= tx[:-1]))):
-        raise MapFormatError(f"{p}: tiles/coords are not sorted by (ty, tx) without repeats")
     same_tile = tile_of_row[1:] == tile_of_row[:-1]
     later = (iy[1:] > iy[:-1]) | ((iy[1:] == iy[:-1]) & (ix[1:] > ix[:-1]))
     if np.any(same_tile & ~later):
