@@ -58,7 +58,7 @@ from uplam.data.dataset import as_time_origin, time_origin
 from uplam.data.perception_image import logits_findings
 from uplam.geometry import GridWindow
 from uplam.io import atomic_write_bytes, atomic_write_text
-from uplam.io.npz import NpzError, read_npz
+from uplam.io.npz import MemberSpec, NpzError, read_npz
 from uplam.io.results import OutputFolderError, check_output_dir
 
 FORMAT_NAME = "uplam-drive"
@@ -69,6 +69,12 @@ FRAME_DIGITS = 6
 DEFAULT_LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 WRITER_THREADS = 2
 MAX_PENDING_FRAMES = 4
+# The largest ground-truth window read (cells). Its layers are dense (classes, instances, known:
+# 6 bytes a cell, 12 GiB at the cap), and uplam scores maps of at most 2^28 cells
+# (uplam.cli.map_cmd.IMAGE_MAX_CELLS), so a larger window is a damaged or hostile file.
+GT_MAX_CELLS = 1 << 31
+# numeric member kinds (bool, integers, floats): strings, records and objects are refused
+NUMERIC_KINDS = "biuf"
 
 logger = logging.getLogger(__name__)
 
@@ -123,10 +129,13 @@ def _read_png(path: Path, mode: str, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def _read_npz(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """The members ``names`` that the archive has (other members are not read)."""
+def _read_npz(
+    path: Path, names: tuple[str, ...], expect: Mapping[str, MemberSpec] | None = None
+) -> dict[str, np.ndarray]:
+    """The members ``names`` that the archive has (other members are not read), each checked
+    against ``expect`` on its ``.npy`` header before it is decoded."""
     try:
-        return read_npz(path, names)
+        return read_npz(path, names, expect=expect)
     except NpzError as exc:
         raise DriveFormatError(str(exc)) from exc
 
@@ -797,8 +806,19 @@ class FolderDataset:
         path = self.path / "perception" / camera / f"{frame_name(i)}.npz"
         if not path.exists():
             return None
-        data = _read_npz(path, ("logits", "alpha", "valid", "instance"))
         shape = (cam.height, cam.width)
+        k = self.taxonomy.num_classes
+        # the calibration's image size bounds every member before it is decoded; the class
+        # axis is free here (the check below names the taxonomy) within a float64 budget
+        per_class = MemberSpec(
+            shape=(*shape, None), kinds="f", max_bytes=cam.height * cam.width * k * 8
+        )
+        per_pixel = MemberSpec(shape=shape, kinds=NUMERIC_KINDS)
+        data = _read_npz(
+            path,
+            ("logits", "alpha", "valid", "instance"),
+            {"logits": per_class, "alpha": per_class, "valid": per_pixel, "instance": per_pixel},
+        )
         valid = data.get("valid")
         instance = data.get("instance")
         try:
@@ -808,7 +828,6 @@ class FolderDataset:
                 raise ValueError(f"instance: expected shape {shape}, got {instance.shape}")
             inst = None if instance is None else as_array(instance, "instance", shape, np.int32)
             mask = None if valid is None else as_array(valid, "valid", shape, np.bool_)
-            k = self.taxonomy.num_classes
             builders = {
                 "logits": lambda a: PerceptionImage.from_logits(a, inst, valid=mask),
                 "alpha": lambda a: PerceptionImage.from_evidence(a, inst, mask),
@@ -907,10 +926,29 @@ class FolderDataset:
         map_path = folder / "map.npz"
         if not map_path.exists():
             return None
-        data = _read_npz(map_path, ("window", "resolution", "classes", "instances", "known"))
+        # the window first: it sets the shape every layer must declare before it is decoded
+        head = _read_npz(
+            map_path,
+            ("window", "resolution"),
+            {"window": MemberSpec(shape=(4,), kinds="iu"), "resolution": MemberSpec(shape=())},
+        )
         try:
-            ix0, iy0, nx, ny = (int(v) for v in data["window"])
-            window = GridWindow(ix0, iy0, nx, ny, float(data["resolution"]))
+            ix0, iy0, nx, ny = (int(v) for v in head["window"])
+            window = GridWindow(ix0, iy0, nx, ny, float(head["resolution"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DriveFormatError(f"{map_path}: invalid ground-truth map ({exc})") from exc
+        if nx * ny > GT_MAX_CELLS:
+            raise DriveFormatError(
+                f"{map_path}: invalid ground-truth map (window of {nx} x {ny} cells, more than "
+                f"{GT_MAX_CELLS}: its dense layers would take {6 * nx * ny / 2**30:.0f} GiB)"
+            )
+        layer = MemberSpec(shape=(ny, nx), kinds=NUMERIC_KINDS, max_bytes=8 * nx * ny)
+        data = _read_npz(
+            map_path,
+            ("classes", "instances", "known"),
+            {"classes": layer, "instances": layer, "known": layer},
+        )
+        try:
             landmarks = self._read_landmarks(folder / "landmarks.csv")
             k = self.taxonomy.num_classes
             classes = np.asarray(data["classes"])
@@ -932,6 +970,10 @@ class FolderDataset:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise DriveFormatError(f"{map_path}: invalid ground-truth map ({exc})") from exc
+        except MemoryError:
+            raise DriveFormatError(
+                f"{map_path}: the ground-truth window of {nx} x {ny} cells does not fit in memory"
+            ) from None
 
     @staticmethod
     def _read_landmarks(path: Path) -> LandmarkTable:

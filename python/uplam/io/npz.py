@@ -68,6 +68,16 @@ class MemberSpec:
         return "(" + ", ".join(dims) + ("," if len(dims) == 1 else "") + ")"
 
 
+_KIND_NAMES = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "float"}
+
+
+def _kinds_text(kinds: str) -> str:
+    """``"fi"`` -> ``"a float or signed integer array"``."""
+    names = [_KIND_NAMES.get(k, repr(k)) for k in kinds]
+    text = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+    return f"a {text} array"
+
+
 class _Counted:
     """A read-only stream that counts the bytes read (the ``.npy`` header's length)."""
 
@@ -94,10 +104,10 @@ def _check_member(
         raise NpzError(f"{where} has a negative dimension in its header shape {shape}")
     if spec is not None:
         if spec.dtype is not None and dtype.str != spec.dtype:
-            raise NpzError(f"{where} has dtype {dtype.str} in its header, expected {spec.dtype}")
+            raise NpzError(f"{where}: expected dtype {spec.dtype}, got {dtype.str} (.npy header)")
         if spec.kinds is not None and dtype.kind not in spec.kinds:
             raise NpzError(
-                f"{where} has dtype {dtype} in its header, expected kind(s) {spec.kinds!r}"
+                f"{where}: expected {_kinds_text(spec.kinds)}, got {dtype} (.npy header)"
             )
         if spec.shape is not None and (
             len(shape) != len(spec.shape)
@@ -106,7 +116,7 @@ def _check_member(
                 for want, got in zip(spec.shape, shape, strict=True)
             )
         ):
-            raise NpzError(f"{where} has shape {shape} in its header, expected {spec.describe()}")
+            raise NpzError(f"{where}: expected shape {spec.describe()}, got {shape} (.npy header)")
     nbytes = math.prod(shape) * dtype.itemsize
     if spec is not None and spec.max_bytes is not None and nbytes > spec.max_bytes:
         raise NpzError(
