@@ -30,6 +30,7 @@ follow that bound and the observed cells, not ``block_tiles`` x the tile size; t
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import uuid
@@ -556,6 +557,35 @@ def _chunk_dir(group: Any, arr: Any) -> Path | None:
     return Path(group.store.root) / arr.path
 
 
+# Blosc's frame header (c-blosc 1 and the start of a Blosc 2 chunk): version, compressor
+# version, flags, type size, then uncompressed bytes, block size and frame bytes (uint32 LE)
+BLOSC_HEADER_BYTES = 16
+
+
+def _decode_chunk(
+    data: bytes, dtype: np.dtype, shape: tuple[int, ...], decompress: Any
+) -> np.ndarray:
+    """Decode one Blosc chunk file into a ``shape`` array of ``dtype``; ValueError when its
+    frame header declares another size, checked before anything is decompressed (a frame
+    of a few kB may declare gigabytes)."""
+    expected = math.prod(shape) * dtype.itemsize
+    if len(data) < BLOSC_HEADER_BYTES:
+        raise ValueError(f"{len(data)} bytes, shorter than a Blosc header")
+    nbytes = int.from_bytes(data[4:8], "little")
+    cbytes = int.from_bytes(data[12:16], "little")
+    if nbytes != expected:
+        raise ValueError(
+            f"its Blosc header declares {nbytes} bytes decompressed, a chunk of {shape} "
+            f"{dtype} holds {expected}; refused before decompressing"
+        )
+    if cbytes != len(data):
+        raise ValueError(f"its Blosc header declares {cbytes} bytes, the file holds {len(data)}")
+    block = np.empty(shape, dtype)
+    # into a buffer of exactly the expected size: Blosc refuses a frame that needs more
+    decompress(data, block)
+    return block
+
+
 class TileStore:
     """A complete tile store, opened for reading (see the module docstring).
 
@@ -1034,7 +1064,7 @@ class TileStore:
                         f"array {name}: chunk of tile ({tx}, {ty}) is unreadable ({exc})"
                     ) from exc
                 try:
-                    block = np.frombuffer(decompress(data), dtype).reshape(shape)
+                    block = _decode_chunk(data, dtype, shape, decompress)
                 except Exception as exc:  # blosc raises several types for a damaged frame
                     tx, ty = (int(v) for v in self._tiles[idx])
                     raise self._fail(
