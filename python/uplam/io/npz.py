@@ -68,6 +68,8 @@ class MemberSpec:
         return "(" + ", ".join(dims) + ("," if len(dims) == 1 else "") + ")"
 
 
+# the most bytes of a member's array read at a time
+READ_PIECE_BYTES = 16 << 20
 _KIND_NAMES = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "float"}
 
 
@@ -151,13 +153,15 @@ def _read_member(
         if size < info.file_size:
             raise NpzError(f"{p}: member {name} has bytes after its array")
         flat = np.empty(math.prod(shape), dtype=dtype)
-        view = memoryview(flat.view(np.uint8)) if nbytes else memoryview(b"")
+        raw = flat.view(np.uint8) if nbytes else np.zeros(0, np.uint8)
         filled = 0
         while filled < nbytes:
-            got = member.readinto(view[filled:])
-            if not got:
+            # in pieces of at most 16 MiB: the array is the only full-size buffer
+            piece = member.read(min(nbytes - filled, READ_PIECE_BYTES))
+            if not piece:
                 raise EOFError(f"member {name} ends after {filled} of {nbytes} array bytes")
-            filled += got
+            raw[filled : filled + len(piece)] = np.frombuffer(piece, np.uint8)
+            filled += len(piece)
         # nothing may follow the array (this read also reaches the member's end, where
         # zipfile checks the CRC-32)
         if member.read(1):
