@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from uplam._validation import as_array, as_integer, as_pose, decimal_numbers, sequence_index
 from uplam.classes import PAPER_TAXONOMY, VOID_ID, ClassTaxonomy
@@ -58,6 +58,7 @@ from uplam.data.dataset import as_time_origin, time_origin
 from uplam.data.perception_image import logits_findings
 from uplam.geometry import GridWindow
 from uplam.io import atomic_write_bytes, atomic_write_text
+from uplam.io.files import check_regular, open_regular, read_regular_bytes, read_regular_text
 from uplam.io.npz import MemberSpec, NpzError, read_npz
 from uplam.io.results import OutputFolderError, check_output_dir
 
@@ -75,6 +76,14 @@ MAX_PENDING_FRAMES = 4
 GT_MAX_CELLS = 1 << 31
 # numeric member kinds (bool, integers, floats): strings, records and objects are refused
 NUMERIC_KINDS = "biuf"
+# Size limits of the files read (only regular files are read, see uplam.io.files): far above
+# real data, they stop a sparse or wrong file before it is read whole.
+META_MAX_BYTES = 16 * 2**20  # meta.json: calibration and taxonomy, a few kB
+TEXT_MAX_BYTES_PER_NUMBER = 256  # timestamps.txt, poses.txt: ~25 bytes per number written
+TEXT_MAX_BYTES_EXTRA = 2**20
+MAX_SCAN_POINTS = 2**26  # points of one lidar/*.bin scan (a 128-beam scanner gives ~0.3 M)
+PNG_MAX_BYTES_EXTRA = 16 * 2**20  # beyond 4 x the pixel bytes: metadata chunks (ICC, text)
+LANDMARKS_MAX_BYTES = 2**30  # ground_truth/landmarks.csv: ~60 bytes per landmark
 
 logger = logging.getLogger(__name__)
 
@@ -106,8 +115,15 @@ def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
 
 
 def _read_png(path: Path, mode: str, shape: tuple[int, ...]) -> np.ndarray:
+    # a PNG rarely exceeds its pixels' bytes (deflate stores incompressible data with ~0.1 %
+    # overhead): 4 x that plus room for metadata chunks
+    pixel_bytes = int(np.prod(shape)) * (2 if mode == "I;16" else 1)
+    limit = 4 * pixel_bytes + PNG_MAX_BYTES_EXTRA
     try:
-        with Image.open(path) as img:
+        with (
+            open_regular(path, limit, "PNG image", DriveFormatError) as handle,
+            Image.open(handle) as img,
+        ):
             # the header's size and mode first: decoding a wrong 12000 x 12000 image to
             # refuse it afterwards would cost 430 MB
             if (img.height, img.width) != shape[:2]:
@@ -122,6 +138,9 @@ def _read_png(path: Path, mode: str, shape: tuple[int, ...]) -> np.ndarray:
         raise DriveFormatError(f"{path}: file is missing") from None
     except DriveFormatError:
         raise
+    except UnidentifiedImageError:
+        # PIL's message names the file object, not the file
+        raise DriveFormatError(f"{path}: not a readable PNG (not an image file)") from None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise DriveFormatError(f"{path}: not a readable PNG ({exc})") from exc
     if arr.shape != shape:
@@ -165,8 +184,10 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 def read_meta_json(path: Path) -> Any:
     """The parsed ``meta.json`` at ``path``: DriveFormatError naming the file for text that is
     not JSON, nested too deeply, holds an integer of more digits than Python converts, or
-    names a key twice in one object. OSError (a missing file included) is left to the caller."""
-    text = path.read_bytes()
+    names a key twice in one object, and for a file that is not a regular file of at most
+    META_MAX_BYTES (a FIFO, a device: :mod:`uplam.io.files`). OSError (a missing file
+    included) is left to the caller."""
+    text = read_regular_bytes(path, META_MAX_BYTES, "meta.json", DriveFormatError)
     try:
         return json.loads(text.decode("utf-8"), object_pairs_hook=_unique_keys)
     except UnicodeDecodeError as exc:
@@ -592,8 +613,9 @@ def _remove_drive(folder: Path) -> None:
 
 
 def _read_text_rows(path: Path, columns: int, rows: int) -> np.ndarray:
+    limit = TEXT_MAX_BYTES_EXTRA + rows * columns * TEXT_MAX_BYTES_PER_NUMBER
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular_text(path, limit, f"{path.name} of {rows} rows", DriveFormatError)
     except FileNotFoundError:
         raise DriveFormatError(f"{path}: file is missing") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -641,7 +663,7 @@ class FolderDataset:
         folder, or an unfinished drive (:func:`is_unfinished_drive`); the last two are claimed
         so that opening them says what is wrong."""
         meta = Path(path) / "meta.json"
-        if not meta.is_file():
+        if not meta.exists():
             return is_unfinished_drive(path)
         try:
             data = read_meta_json(meta)
@@ -742,11 +764,14 @@ class FolderDataset:
                     where = f"{self.path / 'poses.txt'}: line {i + 1}"
                     raise DriveFormatError(f"{where}: {exc}") from None
             self._poses = poses
-        missing = [
-            frame_name(i)
-            for i in range(self.num_frames)
-            if not (self.path / "lidar" / f"{frame_name(i)}.bin").is_file()
-        ]
+        missing = []
+        for i in range(self.num_frames):
+            scan = self.path / "lidar" / f"{frame_name(i)}.bin"
+            try:
+                # a FIFO or device is refused as what it is, not counted as missing
+                check_regular(scan, DriveFormatError)
+            except OSError:
+                missing.append(frame_name(i))
         if missing:
             raise DriveFormatError(
                 f"{self.path / 'lidar'}: {len(missing)} of {self.num_frames} scans are missing "
@@ -783,13 +808,13 @@ class FolderDataset:
         """(N, C) float32 LiDAR points of frame ``index``."""
         i = self._index(index)
         path = self.path / "lidar" / f"{frame_name(i)}.bin"
+        row = self.lidar_dtype.itemsize * len(self.lidar_columns)
         try:
-            raw = path.read_bytes()
+            raw = read_regular_bytes(path, MAX_SCAN_POINTS * row, "LiDAR scan", DriveFormatError)
         except FileNotFoundError:
             raise DriveFormatError(f"{path}: file is missing") from None
         except OSError as exc:
             raise DriveFormatError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-        row = self.lidar_dtype.itemsize * len(self.lidar_columns)
         if len(raw) % row:
             raise DriveFormatError(
                 f"{path}: {len(raw)} bytes is not a whole number of {row}-byte points "
@@ -980,8 +1005,14 @@ class FolderDataset:
         if not path.exists():
             return LandmarkTable.empty()
         try:
-            with path.open(newline="", encoding="utf-8") as handle:
-                rows = list(csv.DictReader(handle))
+            text = read_regular_text(path, LANDMARKS_MAX_BYTES, "landmark table", DriveFormatError)
+        except OSError as exc:
+            raise DriveFormatError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        except UnicodeDecodeError as exc:
+            raise DriveFormatError(f"{path}: invalid landmark table ({exc})") from exc
+        try:
+            # the text keeps its line endings, as newline="" would (quoted fields may hold any)
+            rows = list(csv.DictReader(io.StringIO(text)))
             return LandmarkTable(
                 ids=np.array([int(r["id"]) for r in rows], dtype=np.int64),
                 class_ids=np.array([int(r["class_id"]) for r in rows], dtype=np.uint8),

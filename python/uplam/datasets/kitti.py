@@ -44,6 +44,7 @@ perception.
 from __future__ import annotations
 
 import calendar
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -57,6 +58,7 @@ from uplam._validation import decimal_numbers, sequence_index
 from uplam.data.calibration import Calibration, CameraCalibration
 from uplam.data.frame import Frame
 from uplam.geometry.poses import invert_se3
+from uplam.io.files import open_regular, read_regular_text
 
 CAM_TO_CAM = "calib_cam_to_cam.txt"
 VELO_TO_CAM = "calib_velo_to_cam.txt"
@@ -64,6 +66,13 @@ IMU_TO_VELO = "calib_imu_to_velo.txt"
 KITTI_FRAME_PERIOD_S = 0.1
 EARTH_RADIUS_M = 6378137.0
 CAMERAS = ("image_00", "image_01", "image_02", "image_03")
+# Size limits of the files read (only regular files are read, see uplam.io.files): far above
+# real KITTI files, they stop a sparse or wrong file before it is read whole.
+CALIB_MAX_BYTES = 16 * 2**20  # a calib_*.txt: a few kB
+TIMESTAMPS_MAX_BYTES = 256 * 2**20  # 30 bytes per frame: 8 M frames
+OXTS_MAX_BYTES = 2**20  # one packet: 30 numbers on a line
+MAX_SCAN_POINTS = 2**26  # an HDL-64E scan has ~0.12 M points
+IMAGE_MAX_BYTES = 256 * 2**20  # a 1242 x 375 PNG: ~1 MB
 
 
 def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
@@ -72,11 +81,13 @@ def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:
     Non-numeric values (``calib_time``) are skipped. A missing file raises FileNotFoundError;
     a line without ``:``, or numbers that are not finite plain decimals (``nan``, ``inf``,
     ``1_0``, non-ASCII digits: Python's ``float`` takes them), raise ValueError naming the
-    file and line.
+    file and line; so does a path that is no regular file (a FIFO, a device) or a file above
+    :data:`CALIB_MAX_BYTES`.
     """
     p = Path(path)
     values: dict[str, np.ndarray] = {}
-    for number, line in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1):
+    text = read_regular_text(p, CALIB_MAX_BYTES, "KITTI calibration file", ValueError)
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -272,7 +283,8 @@ def read_timestamps(path: str | Path) -> tuple[np.ndarray, float | None]:
     stamps: list[float] = []
     first: datetime | None = None
     first_fraction = 0.0
-    for number, line in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1):
+    content = read_regular_text(p, TIMESTAMPS_MAX_BYTES, "KITTI timestamps file", ValueError)
+    for number, line in enumerate(content.splitlines(), start=1):
         text = line.strip()
         if not text:
             continue
@@ -302,13 +314,17 @@ def read_timestamps(path: str | Path) -> tuple[np.ndarray, float | None]:
 def read_velodyne_scan(path: str | Path) -> np.ndarray:
     """(N, 4) float32 x, y, z (m, Velodyne frame), reflectance of one ``.bin`` scan.
 
-    A file whose size is not a multiple of 16 bytes is truncated or not a scan: ValueError.
+    A file whose size is not a multiple of 16 bytes is truncated or not a scan: ValueError;
+    so is a path that is no regular file (a FIFO, a device) or a file of more than
+    :data:`MAX_SCAN_POINTS` points.
     """
     p = Path(path)
-    size = p.stat().st_size
-    if size % 16:
-        raise ValueError(f"{p}: {size} bytes is not a whole number of float32 x4 points")
-    return np.fromfile(p, dtype="<f4").reshape(-1, 4)
+    with open_regular(p, MAX_SCAN_POINTS * 16, "Velodyne scan", ValueError) as handle:
+        size = os.fstat(handle.fileno()).st_size
+        if size % 16:
+            raise ValueError(f"{p}: {size} bytes is not a whole number of float32 x4 points")
+        # count: the size checked, even if the file grows meanwhile
+        return np.fromfile(handle, dtype="<f4", count=size // 4).reshape(-1, 4)
 
 
 class KittiRawDataset:
@@ -373,7 +389,10 @@ class KittiRawDataset:
         for cam in self.camera_names:
             first = self.image_files[cam][0]
             try:
-                with Image.open(first) as img:
+                with (
+                    open_regular(first, IMAGE_MAX_BYTES, "KITTI image", ValueError) as handle,
+                    Image.open(handle) as img,
+                ):
                     width, height = img.size
             except (OSError, Image.DecompressionBombError) as exc:
                 raise ValueError(f"{first}: cannot read the image ({exc})") from exc
@@ -432,7 +451,10 @@ class KittiRawDataset:
         path = self.image_files[camera][self._check_index(index)]
         expected = self.calibration.cameras[camera]
         try:
-            with Image.open(path) as img:
+            with (
+                open_regular(path, IMAGE_MAX_BYTES, "KITTI image", ValueError) as handle,
+                Image.open(handle) as img,
+            ):
                 if img.size != (expected.width, expected.height):
                     raise ValueError(
                         f"{path}: image of {img.width} x {img.height} pixels, the drive's "
@@ -452,7 +474,8 @@ class KittiRawDataset:
         candidates = [self.path / "velodyne_points" / "timestamps.txt"]
         candidates += [self.path / cam / "timestamps.txt" for cam in self.camera_names]
         for candidate in candidates:
-            if candidate.is_file():
+            # exists, not is_file: a FIFO or device is refused, not passed over for 10 Hz
+            if candidate.exists():
                 stamps, origin = read_timestamps(candidate)
                 if stamps.size != n:
                     raise ValueError(f"{candidate}: {stamps.size} timestamps for {n} frames")
@@ -472,10 +495,11 @@ class KittiRawDataset:
         packets = []
         for stem in stems:
             f = oxts_dir / f"{stem}.txt"
-            if not f.is_file():
+            if not f.exists():
                 raise ValueError(f"{oxts_dir}: no oxts packet for frame {stem}")
+            text = read_regular_text(f, OXTS_MAX_BYTES, "oxts packet", ValueError)
             try:
-                values = np.array(f.read_text(encoding="utf-8").split(), dtype=np.float64)
+                values = np.array(text.split(), dtype=np.float64)
             except ValueError as exc:
                 raise ValueError(f"{f}: not an oxts packet ({exc})") from exc
             if values.size < 6:

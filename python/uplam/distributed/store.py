@@ -55,6 +55,7 @@ from uplam.distributed.partial import (
     merge_pieces,
 )
 from uplam.geometry.grid import GridWindow
+from uplam.io.files import read_regular_bytes
 from uplam.mapping.landmarks import LandmarkData
 from uplam.mapping.map_file import OLD_VERSION_REASON, quantization
 from uplam.mapping.panoptic_map import (
@@ -82,6 +83,8 @@ INDEX_CHUNK_ROWS = 1 << 16
 PASS_EDGE_CELLS = 512
 # TileStore's tile cache of class layers: 1024 tiles of 64 x 64 cells at 5 bytes per cell
 DEFAULT_CACHE_MIB = 20.0
+# a chunk file read is refused above twice its decoded bytes plus this (Blosc's header is 16)
+CHUNK_MAX_BYTES_EXTRA = 1 << 16
 
 # cell array -> (dtype, has a class axis); order = the columns of tiles/checksums
 CELL_ARRAYS: dict[str, tuple[str, bool]] = {
@@ -1049,16 +1052,21 @@ class TileStore:
             dtype = np.dtype(CELL_ARRAYS[name][0])
             shape = tuple(arr.chunks)
             extra = (0,) * (len(shape) - 2)  # the class axis is one chunk
+            # Blosc adds a 16-byte header (and stores incompressible blocks as they are): a
+            # chunk file beyond twice its decoded bytes is damaged, or a sparse or special file
+            limit = 2 * dtype.itemsize * int(np.prod(shape)) + CHUNK_MAX_BYTES_EXTRA
             out = []
             for idx, (cx, cy) in zip(picked, rel, strict=True):
                 key = arr.metadata.encode_chunk_key((int(cy), int(cx), *extra))
                 try:
-                    data = (folder / key).read_bytes()
+                    # a regular file only: a FIFO would block, /dev/zero be read forever
+                    data = read_regular_bytes(folder / key, limit, "tile chunk", ValueError)
                 except FileNotFoundError:
                     # an all-zero chunk is not written: zarr reads it as the fill value
                     out.append(np.zeros(shape, dtype))
                     continue
-                except OSError as exc:
+                except (OSError, ValueError) as exc:
+                    # ValueError: not a regular file, or too large (read_regular_bytes)
                     tx, ty = (int(v) for v in self._tiles[idx])
                     raise self._fail(
                         f"array {name}: chunk of tile ({tx}, {ty}) is unreadable ({exc})"

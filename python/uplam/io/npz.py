@@ -22,9 +22,11 @@ import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, BinaryIO
 
 import numpy as np
+
+from uplam.io.files import ErrorFactory, open_regular
 
 # what reading a damaged archive or member raises (numpy, zipfile, zlib)
 NPZ_READ_ERRORS: tuple[type[BaseException], ...] = (
@@ -39,6 +41,11 @@ NPZ_READ_ERRORS: tuple[type[BaseException], ...] = (
     tokenize.TokenError,
     RecursionError,
 )
+
+
+# the largest archive opened: far above any drive file or map (a 4 GB map file is legal); it
+# stops a sparse or endless file, not a big map
+NPZ_MAX_BYTES = 64 * 2**30
 
 
 class NpzError(ValueError):
@@ -171,6 +178,25 @@ def _read_member(
     return flat.reshape(shape)
 
 
+def open_archive(
+    path: Path,
+    error: ErrorFactory,
+    *,
+    what: str = ".npz archive",
+    max_bytes: int = NPZ_MAX_BYTES,
+    missing: str = "file is missing",
+) -> BinaryIO:
+    """``path`` opened for reading when it is a regular file of at most ``max_bytes`` bytes
+    (:func:`uplam.io.files.open_regular`: no FIFO, device or folder); else ``error`` naming
+    the file and the reason (``missing`` for a file that is not there)."""
+    try:
+        return open_regular(path, max_bytes, what, error)
+    except FileNotFoundError:
+        raise error(f"{path}: {missing}") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot be read ({exc.strerror or exc})") from None
+
+
 def check_readable(path: Path, error: type[Exception]) -> None:
     """Raise ``error`` naming ``path`` and the reason when the file cannot be opened (no
     permission, a folder): ``zipfile.is_zipfile`` would report such a file as no ZIP file."""
@@ -197,14 +223,12 @@ def read_npz(
     every member gets (no objects, the header's size within the ZIP directory's).
     """
     p = Path(path)
-    if not p.is_file():
-        raise NpzError(f"{p}: file is missing")
-    check_readable(p, NpzError)
+    handle = open_archive(p, NpzError)
     try:
-        if not zipfile.is_zipfile(p):
+        if not zipfile.is_zipfile(handle):
             # np.load would try it as a pickle and suggest allow_pickle=True
             raise NpzError(f"{p}: not a readable .npz archive (not a ZIP file)")
-        with zipfile.ZipFile(p) as zf:
+        with zipfile.ZipFile(handle) as zf:
             members = {
                 info.filename.removesuffix(".npy"): info
                 for info in zf.infolist()
@@ -228,3 +252,5 @@ def read_npz(
         raise NpzError(
             f"{p}: not a readable .npz archive, truncated or corrupt ({type(exc).__name__}: {exc})"
         ) from exc
+    finally:
+        handle.close()

@@ -31,7 +31,13 @@ import numpy as np
 from uplam import __version__
 from uplam.classes import ClassTaxonomy
 from uplam.io.atomic import atomic_write
-from uplam.io.npz import NPZ_READ_ERRORS, MemberSpec, NpzError, check_readable, read_npz
+from uplam.io.npz import (
+    NPZ_READ_ERRORS,
+    MemberSpec,
+    NpzError,
+    open_archive,
+    read_npz,
+)
 from uplam.mapping.landmarks import LandmarkData
 from uplam.mapping.panoptic_map import RAW_FIELDS, PanopticMap, RawCells
 from uplam.mapping.quantization import (
@@ -148,13 +154,16 @@ def save_map(panoptic_map: PanopticMap, path: str | Path) -> Path:
 
 
 def read_header(path: str | Path) -> dict[str, Any]:
-    """The JSON header of a map file (checks that it is a map file of a known version)."""
+    """The JSON header of a map file (checks that it is a map file of a known version).
+
+    Only a regular file (symbolic links followed) of at most
+    :data:`~uplam.io.npz.NPZ_MAX_BYTES` (64 GiB) is opened: a FIFO, device or folder raises
+    :class:`MapFormatError` naming what it is."""
     p = Path(path)
-    if not p.is_file():
-        raise MapFormatError(f"{p}: no such map file")
-    check_readable(p, MapFormatError)
+    # a regular file only: a FIFO would block the open, a device would be read forever
+    handle = open_archive(p, MapFormatError, what="map file", missing="no such map file")
     try:
-        with zipfile.ZipFile(p) as zf:
+        with zipfile.ZipFile(handle) as zf:
             size = zf.getinfo(HEADER_NAME).file_size
             if size > MAX_HEADER_BYTES:
                 raise MapFormatError(
@@ -168,6 +177,8 @@ def read_header(path: str | Path) -> dict[str, Any]:
         raise
     except NPZ_READ_ERRORS as exc:
         raise MapFormatError(f"{p}: not a readable map file, truncated or corrupt ({exc})") from exc
+    finally:
+        handle.close()
     try:
         header = json.loads(raw.decode("utf-8"))
     except RecursionError:

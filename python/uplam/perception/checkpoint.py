@@ -24,9 +24,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 from safetensors import SafetensorError
@@ -38,12 +39,19 @@ from uplam._validation import as_integer
 from uplam.classes import ClassTaxonomy
 from uplam.config.training import InstanceGroupingConfig, NetworkConfig, TrainingConfig
 from uplam.io.atomic import atomic_write_bytes
+from uplam.io.files import open_regular
 from uplam.perception.model import EvidentialPanopticNet
 
 FORMAT = "uplam-evidential-panoptic"
 VERSION = 1
 META_KEY = "uplam"
 TRAIN_META_KEY = "uplam_train"
+# safetensors' own limit on its JSON header (MAX_HEADER_SIZE there)
+MAX_HEADER_BYTES = 100_000_000
+# the largest checkpoint opened: far above this network's (MBs to a few hundred MB); it stops
+# a sparse or wrong file, the header check below stops the rest before the tensors are read
+CHECKPOINT_MAX_BYTES = 64 * 2**30
+_UNREADABLE = "not a readable safetensors file (corrupt or truncated?)"
 
 
 class CheckpointError(ValueError):
@@ -200,21 +208,64 @@ def save_checkpoint(
     return path
 
 
+def _read_header(path: Path, handle: BinaryIO, size: int) -> dict[str, Any]:
+    """The JSON header of the safetensors file open as ``handle`` (``size`` bytes), read
+    without the tensors: its length (the first 8 bytes) must fit the file, and the tensors it
+    lists must end where the file ends."""
+    prefix = handle.read(8)
+    length = int.from_bytes(prefix, "little")
+    if len(prefix) < 8 or length > min(size - 8, MAX_HEADER_BYTES):
+        raise CheckpointError(
+            f"{path}: {_UNREADABLE}: its header claims {length:,} bytes, the file holds "
+            f"{size:,} (at most {MAX_HEADER_BYTES:,} are read)"
+        )
+    try:
+        header = json.loads(handle.read(length))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise CheckpointError(f"{path}: {_UNREADABLE}: header is not valid JSON ({exc})") from exc
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path}: {_UNREADABLE}: header is not a JSON object")
+    try:
+        end = max(
+            (
+                int(entry["data_offsets"][1])
+                for name, entry in header.items()
+                if name != "__metadata__"
+            ),
+            default=0,
+        )
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise CheckpointError(
+            f"{path}: {_UNREADABLE}: a tensor without data_offsets ({exc!r})"
+        ) from exc
+    if 8 + length + end != size:
+        raise CheckpointError(
+            f"{path}: {_UNREADABLE}: its tensors end at byte {8 + length + end:,}, the file "
+            f"holds {size:,}"
+        )
+    return header
+
+
 def _read_safetensors(path: Path, key: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     try:
-        raw = path.read_bytes()
+        # a regular file only (a FIFO would block, /dev/zero be read forever)
+        handle = open_regular(path, CHECKPOINT_MAX_BYTES, "checkpoint", CheckpointError)
     except FileNotFoundError:
         raise FileNotFoundError(f"checkpoint not found: {path}") from None
     except IsADirectoryError:
         raise CheckpointError(f"{path}: is a folder; pass the .safetensors file") from None
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    with handle:
+        size = os.fstat(handle.fileno()).st_size
+        # the header first: a damaged length or a sparse file is refused after a few bytes
+        header = _read_header(path, handle, size)
+        handle.seek(0)
+        raw = handle.read(size)
     try:
         tensors = st_load(raw)
-        header_len = int.from_bytes(raw[:8], "little")
-        header = json.loads(raw[8 : 8 + header_len])
-    except (SafetensorError, ValueError, json.JSONDecodeError, RuntimeError, RecursionError) as exc:
-        raise CheckpointError(
-            f"{path}: not a readable safetensors file (corrupt or truncated?): {exc}"
-        ) from exc
+    except (SafetensorError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: {_UNREADABLE}: {exc}") from exc
     text = (header.get("__metadata__") or {}).get(key)
     if text is None:
         raise CheckpointError(f"{path}: safetensors file without uplam metadata ({key!r})")
@@ -276,7 +327,7 @@ def load_training_state(
     """Restore momentum buffers, optimizer hyperparameters and the torch generator from
     ``NAME.train.safetensors`` next to the weights file ``path``."""
     state_path = train_state_path(path)
-    if not state_path.is_file():
+    if not state_path.exists():  # a FIFO or device is refused by the read, as what it is
         raise FileNotFoundError(
             f"cannot resume: training state {state_path} is missing (the weights file alone "
             "only serves inference)"
