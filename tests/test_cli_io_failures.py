@@ -109,15 +109,16 @@ def test_unreadable_files_are_named_with_the_reason(
 ) -> None:
     ds = FolderDataset(drive)
     target = drive / "lidar" / "000001.bin"
-    read_bytes = Path.read_bytes
+    real_open = open
 
-    def denied(self: Path) -> bytes:
-        if self == target:
-            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
-        return read_bytes(self)
+    def denied(path, *a, **k):  # type: ignore[no-untyped-def]
+        if Path(path) == target:
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        return real_open(path, *a, **k)
 
     with monkeypatch.context() as m:
-        m.setattr(Path, "read_bytes", denied)
+        # uplam.io.files opens through builtins.open (with an O_NONBLOCK opener)
+        m.setattr("builtins.open", denied)
         with pytest.raises(DriveFormatError, match=r"000001\.bin: cannot be read \(Permission"):
             ds.read_points(1)
         result = CliRunner().invoke(app, ["map", str(drive), "--out", str(tmp_path / "m")])
