@@ -313,6 +313,20 @@ def test_a_blosc_chunk_bomb_is_refused_from_its_frame_header(map_file, tmp_path)
     tx, ty = (int(v) for v in store.tiles[0])
     chunk = store.path / "counts" / "c" / str(ty - ty0) / str(tx - tx0)
     assert chunk.is_file()
+    # a chunk of the right file size whose frame header declares a bomb: refused from the
+    # header (the 16-byte Blosc 1 header: nbytes, the decoded size, at bytes 4..8)
+    good = chunk.read_bytes()
+    chunk.write_bytes(good[:4] + BOMB_BYTES.to_bytes(4, "little") + good[8:])
+    with (
+        small_and_quick(),
+        pytest.raises(
+            TileStoreError,
+            match=rf"array counts: chunk of tile \({tx}, {ty}\) .*Blosc header declares "
+            rf"{BOMB_BYTES} bytes",
+        ),
+    ):
+        TileStore(store.path).load()
+    # a whole bomb (256 MB of zeros compressed) is refused from its file size, unread
     codec = Blosc(cname="zstd", clevel=1, shuffle=Blosc.NOSHUFFLE)
     chunk.write_bytes(codec.encode(np.zeros(BOMB_BYTES, np.uint8)))
     assert chunk.stat().st_size < BOMB_BYTES // 100
@@ -320,8 +334,7 @@ def test_a_blosc_chunk_bomb_is_refused_from_its_frame_header(map_file, tmp_path)
         small_and_quick(),
         pytest.raises(
             TileStoreError,
-            match=rf"array counts: chunk of tile \({tx}, {ty}\) .*Blosc header declares "
-            rf"{BOMB_BYTES} bytes",
+            match=rf"array counts: chunk of tile \({tx}, {ty}\) .*more than a tile chunk can hold",
         ),
     ):
         TileStore(store.path).load()
