@@ -269,9 +269,16 @@ def test_uplam_localize_warns_and_records_the_findings(written, tmp_path):
     assert metrics["warnings"][0] == lines[0].removeprefix("warning: ")
 
 
-def test_uplam_localize_prints_the_filters_notes_once_and_records_them(written, tmp_path):
+def test_uplam_localize_prints_the_filters_notes_once_and_records_them(
+    written, tmp_path, monkeypatch
+):
     # a threshold of 1 counts every update whose particles miss any mapped cell: the
-    # lost-track note comes, in the command's own format, and lands in metrics.json
+    # lost-track note comes, in the command's own format, and lands in metrics.json.
+    # Without pytest's root handlers, so that the command's logging.basicConfig installs its
+    # own, as in a terminal (which printed every note once more per seed)
+    import logging
+
+    monkeypatch.setattr(logging.getLogger(), "handlers", [])
     out = tmp_path / "loc"
     args = ["--map", "ground-truth", "--out", str(out), "--particles", "10", "--seeds", "2"]
     args += ["--no-progress", "--set", "localization.low_overlap_fraction=1.0"]

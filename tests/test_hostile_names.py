@@ -18,7 +18,7 @@ from simulation_support import small_config
 from uplam.cli import app
 from uplam.config import ConfigError, UplamConfig
 from uplam.config.simulation import CameraSimConfig
-from uplam.data import CameraCalibration
+from uplam.data import Calibration, CameraCalibration
 from uplam.data.registry import DataloaderRegistry
 from uplam.datasets.folder import DriveFormatError, FolderDataset, write_drive
 from uplam.mapping import MapBuilder, MapFormatError, PanopticMap
@@ -40,6 +40,14 @@ HOSTILE_NAMES = [
     "front\n",
     "x" * 65,
     "caméra",
+    # folders Windows reserves or renames: device names (any case, any extension), a
+    # trailing dot, only dots
+    "CON",
+    "nul",
+    "com1.front",
+    "LPT9",
+    "front.",
+    "...",
 ]
 
 
@@ -82,7 +90,9 @@ def test_a_camera_name_must_be_one_safe_path_component(name):
         CameraSimConfig(name=name)
 
 
-@pytest.mark.parametrize("name", ["front", "image_02", "123", "cam.left-1", "A" * 64])
+@pytest.mark.parametrize(
+    "name", ["front", "image_02", "123", "cam.left-1", "A" * 64, "COM10", "console", ".left"]
+)
 def test_usual_camera_names_are_kept(name):
     assert CameraCalibration(name, K, 80, 60, np.eye(4)).name == name
     assert CameraSimConfig(name=name).name == name
@@ -223,3 +233,9 @@ def test_a_huge_integer_in_a_map_header_names_the_file(tmp_path):
     digits = sys.get_int_max_str_digits()
     with pytest.raises(MapFormatError, match=rf"huge_int\.npz: header\.json .*{digits} digits"):
         PanopticMap.load(bad)
+
+
+def test_camera_names_that_differ_only_in_case_are_refused():
+    cams = {n: CameraCalibration(n, K, 80, 60, np.eye(4)) for n in ("front", "Front")}
+    with pytest.raises(ValueError, match="differ only in case"):
+        Calibration(cams)

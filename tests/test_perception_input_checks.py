@@ -98,6 +98,22 @@ def test_normalized_outputs_stored_as_logits_are_reported_once(drive, tmp_path, 
     assert len(ds.perception_warnings) == 1 and looks_like in ds.perception_warnings[0]
 
 
+def test_a_multi_drive_build_reports_each_drives_perception_warning_once(
+    drive, simulated, tmp_path
+):
+    _rewrite_logits(drive, lambda o: np.exp(_log_softmax(o)))
+    (drive / "lidar" / "000000.bin").write_bytes(b"\0" * 16)  # another recording, one point
+    out = tmp_path / "fleet"
+    result = CliRunner().invoke(
+        app, ["map", str(simulated), str(drive), "--out", str(out), "--no-progress"]
+    )
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.stderr.splitlines() if "'logits' look like" in line]
+    assert len(lines) == 1 and lines[0].startswith(f"warning: {drive}: "), result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert lines[0].removeprefix("warning: ") in summary["warnings"]
+
+
 def test_real_logits_give_no_warning(simulated, tmp_path):
     for path in _perception_files(simulated):
         with np.load(path) as npz:

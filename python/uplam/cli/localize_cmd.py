@@ -279,23 +279,30 @@ _TABLE_ERRORS = (
 class _FilterNotes(logging.Handler):
     """The particle filters' logged warnings (a lost-track figure, empty local maps, ...)
     while ``uplam localize`` runs, so that it prints them in its own ``warning: DRIVE: ...``
-    format, once for all seeds, and lists them in metrics.json. Attached to the
-    ``uplam.localization`` logger, it also keeps them off Python's last-resort handler;
-    handlers the user configured still receive them."""
+    format, once for all seeds, and lists them in metrics.json. While it is attached to the
+    ``uplam.localization`` logger, that logger's records do not propagate (to the command's
+    own root handler, or Python's last-resort one): each note is printed once, by the
+    command."""
 
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
         self.messages: list[str] = []
+        self._propagate = True
 
     def emit(self, record: logging.LogRecord) -> None:
         self.messages.append(record.getMessage())
 
     def __enter__(self) -> _FilterNotes:
-        logging.getLogger("uplam.localization").addHandler(self)
+        log = logging.getLogger("uplam.localization")
+        self._propagate = log.propagate
+        log.propagate = False
+        log.addHandler(self)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        logging.getLogger("uplam.localization").removeHandler(self)
+        log = logging.getLogger("uplam.localization")
+        log.removeHandler(self)
+        log.propagate = self._propagate
 
     def lines(self, seeds: int) -> list[str]:
         """The distinct messages in order, each with how many of the seeds' filters gave it."""

@@ -301,27 +301,38 @@ def _write_tables(
     return files
 
 
-def drive_warnings(ds: Any, poses: Any, label: str) -> list[str]:
+def drive_warnings(ds: Any, poses: Any, label: str, frames: int = 1) -> list[str]:
     """The plausibility findings of a drive (:func:`uplam.data.plausibility.check_drive`; poses
-    (N, 4, 4) world <- vehicle, or None for the dataset's own), each printed once on stderr as
-    ``warning: LABEL: message``; returns the ``LABEL: message`` lines for the run's summary."""
+    (N, 4, 4) world <- vehicle, or None for the dataset's own; ``frames`` read from its start
+    for the image sizes), each printed once on stderr as ``warning: LABEL: message``; returns
+    the ``LABEL: message`` lines for the run's summary."""
     from uplam.data.plausibility import check_drive
 
-    lines = [f"{label}: {finding.message}" for finding in check_drive(ds, poses)]
+    lines = [f"{label}: {finding.message}" for finding in check_drive(ds, poses, frames)]
     for line in lines:
         typer.echo(f"warning: {line}", err=True)
     return lines
 
 
+# Drives of a multi-drive build whose first frame the checks read (image sizes, and the
+# perception input checks of its loader): a fleet's drives usually come from one pipeline,
+# and reading a frame costs about 20 ms a drive here (the pose, timestamp and calibration
+# checks of every drive about 5 ms)
+FLEET_FRAME_CHECKS = 8
+
+
 def _fleet_warnings(datasets: list[Path], dataloader: str | None, poses: str) -> list[str]:
-    """:func:`drive_warnings` of each drive of a multi-drive build, opened here only for the
-    checks: a drive that cannot be opened is left to the build to report (or skip)."""
+    """:func:`drive_warnings` of each drive of a multi-drive build (the first frame read for
+    the first FLEET_FRAME_CHECKS drives only), opened here only for the checks, and the
+    perception warnings of its loader (e.g. probabilities stored as logits), printed and
+    returned as ``DRIVE: message`` lines; a drive that cannot be opened is left to the build
+    to report (or skip)."""
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
 
     registry = DataloaderRegistry.default()
     lines: list[str] = []
-    for path in datasets:
+    for number, path in enumerate(datasets):
         try:
             kind, _ = parse_pose_spec(poses)
             ds = registry.open(path, name=dataloader)
@@ -329,7 +340,11 @@ def _fleet_warnings(datasets: list[Path], dataloader: str | None, poses: str) ->
             table = resolve_poses(poses, ds, None, progress=False) if kind == "file" else None
         except Exception:
             continue
-        lines += drive_warnings(ds, table, str(path))
+        frames = 1 if number < FLEET_FRAME_CHECKS else 0
+        lines += drive_warnings(ds, table, str(path), frames)
+        for text in _dataset_warnings(ds):
+            typer.echo(f"warning: {path}: {text}", err=True)
+            lines.append(f"{path}: {text}")
     return lines
 
 
@@ -489,7 +504,9 @@ def map_command(
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
         try:
-            with abandon_unfinished(fleet_folder):
+            # the loaders' logged warnings: printed (and recorded) by _fleet_warnings for the
+            # drives it reads a frame of, not once more by the build's own reads
+            with abandon_unfinished(fleet_folder), _loader_warnings_printed_here():
                 fleet_warnings = _fleet_warnings(datasets, dataloader, poses)
                 fleet_map(
                     datasets,

@@ -19,17 +19,27 @@ MAX_NAME_LENGTH = 64
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_.\-]+", re.ASCII)
 SAFE_NAME_RULE = (
     f"1 to {MAX_NAME_LENGTH} of the characters A-Z a-z 0-9 _ - . (it names a folder), "
-    "not '.' or '..'"
+    "not only dots, not ending in '.', not a Windows device name (CON, PRN, AUX, NUL, "
+    "COM1-9, LPT1-9)"
+)
+# Windows reserves these folder names (with any extension) and drops trailing dots
+_WINDOWS_DEVICES = frozenset(
+    {"CON", "PRN", "AUX", "NUL"} | {f"{p}{i}" for p in ("COM", "LPT") for i in range(1, 10)}
 )
 
 
 def name_problem(value: object) -> str | None:
     """Why ``value`` cannot name a folder inside a drive, or None when it can: a str of 1 to
-    64 ASCII letters, digits, ``_``, ``-`` or ``.``, not ``.`` or ``..`` (so no ``/``,
-    ``\\``, NUL, absolute path)."""
+    64 ASCII letters, digits, ``_``, ``-`` or ``.``, not ending in ``.`` (so not ``.`` or
+    ``..``, and no ``/``, ``\\``, NUL, absolute path), not a Windows device name."""
     if not isinstance(value, str):
         return f"expected a name (text), got {type(value).__name__}"
-    if len(value) > MAX_NAME_LENGTH or value in (".", "..") or not _SAFE_NAME.fullmatch(value):
+    if (
+        len(value) > MAX_NAME_LENGTH
+        or not _SAFE_NAME.fullmatch(value)
+        or value.endswith(".")
+        or value.split(".")[0].upper() in _WINDOWS_DEVICES
+    ):
         shown = repr(value) if len(value) <= 80 else repr(value[:80]) + f"... ({len(value)} chars)"
         return f"{shown} is not a usable name; expected {SAFE_NAME_RULE}"
     return None
@@ -132,11 +142,19 @@ class Calibration:
 
     def __post_init__(self) -> None:
         cams = dict(self.cameras)
+        folded: dict[str, str] = {}
         for key, cam in cams.items():
             if not isinstance(cam, CameraCalibration):
                 raise ValueError(f"cameras[{key!r}]: expected a CameraCalibration")
             if cam.name != key:
                 raise ValueError(f"cameras[{key!r}]: key differs from camera name {cam.name!r}")
+            # one folder on case-insensitive file systems (Windows, macOS)
+            other = folded.setdefault(key.lower(), key)
+            if other != key:
+                raise ValueError(
+                    f"cameras: {other!r} and {key!r} differ only in case (they would share "
+                    "one folder on Windows and macOS)"
+                )
         object.__setattr__(self, "cameras", cams)
         T = as_pose(self.T_vehicle_lidar, "T_vehicle_lidar")
         object.__setattr__(self, "T_vehicle_lidar", readonly(T))
