@@ -294,7 +294,7 @@ def test_an_empty_map_says_why(drive, tmp_path, break_drive, cause):
     result, summary = _map(drive, tmp_path / "run")
     assert summary["observed_cells"] == 0
     (line,) = [ln for ln in result.stderr.splitlines() if "map_server exports" in ln]
-    assert line.startswith("warning: the map has no observed cells; skipped the PNG")
+    assert line.startswith(f"warning: {drive}: the map has no observed cells; skipped the PNG")
     assert "; likely cause: " in line and line.endswith(cause)
     assert any(cause in w for w in summary["warnings"])
 

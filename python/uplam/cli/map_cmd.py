@@ -140,12 +140,17 @@ def _remove_stale(run_dir: Path, names: tuple[str, ...]) -> None:
 
 
 def _write_map_images(
-    panoptic_map: Any, run_dir: Path, method: str, ros: Any, empty_cause: str | None = None
+    panoptic_map: Any,
+    run_dir: Path,
+    method: str,
+    ros: Any,
+    empty_cause: str | None = None,
+    label: str | None = None,
 ) -> dict[str, Path]:
     """``panoptic.png``, ``uncertainty.png`` and the ROS map_server pair of ``method`` (``ros``:
     the ``mapping.ros_export`` section); none (an empty dict, and a warning, naming
-    ``empty_cause`` when given) when the map has no cells or its window exceeds
-    ``IMAGE_MAX_CELLS``."""
+    ``empty_cause`` when given and starting with ``label``, the drive, when given) when the map
+    has no cells or its window exceeds ``IMAGE_MAX_CELLS``."""
     from uplam.mapping.export import export_ros_map, panoptic_image, save_png, uncertainty_image
 
     window = panoptic_map.window()
@@ -160,7 +165,10 @@ def _write_map_images(
     if skipped is not None:
         _remove_stale(run_dir, IMAGE_NAMES)
         cause = "" if empty_cause is None else f"; likely cause: {empty_cause}"
-        typer.echo(f"warning: {skipped}; skipped the PNG and map_server exports{cause}", err=True)
+        where = "" if label is None else f"{label}: "
+        typer.echo(
+            f"warning: {where}{skipped}; skipped the PNG and map_server exports{cause}", err=True
+        )
         return {}
     files = {
         "panoptic_png": save_png(run_dir / "panoptic.png", panoptic_image(panoptic_map, method)),
@@ -636,7 +644,12 @@ def map_command(
             warnings.append(f"{dataset}: the map has no observed cells: {empty_cause}")
         files.update(
             _write_map_images(
-                panoptic_map, run_dir, chosen, cfg.mapping.ros_export, empty_cause=empty_cause
+                panoptic_map,
+                run_dir,
+                chosen,
+                cfg.mapping.ros_export,
+                empty_cause=empty_cause,
+                label=str(dataset),
             )
         )
         files.update(_write_tables(run_dir, panoptic_map, _frames_csv(builder.reports), cfg))

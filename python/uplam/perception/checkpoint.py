@@ -221,7 +221,8 @@ def _read_header(path: Path, handle: BinaryIO, size: int) -> dict[str, Any]:
         )
     try:
         header = json.loads(handle.read(length))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:
+        # ValueError: not UTF-8, not JSON, or an integer of more digits than int() converts
         raise CheckpointError(f"{path}: {_UNREADABLE}: header is not valid JSON ({exc})") from exc
     if not isinstance(header, dict):
         raise CheckpointError(f"{path}: {_UNREADABLE}: header is not a JSON object")
