@@ -296,6 +296,11 @@ def test_a_checkpoint_header_is_checked_before_the_tensors_are_read(tmp_path: Pa
     header = b'{"w":{"dtype":"F32","shape":[1000],"data_offsets":[0,4000]}}'
     short.write_bytes(len(header).to_bytes(8, "little") + header + bytes(40))
     _assert_refused_unread(lambda: load_checkpoint(short), CheckpointError, "tensors end at byte")
+    huge = tmp_path / "huge.safetensors"
+    header = b'{"n": ' + b"7" * 5000 + b"}"  # more digits than int() converts
+    huge.write_bytes(len(header).to_bytes(8, "little") + header)
+    with pytest.raises(CheckpointError, match=r"huge\.safetensors: .*header is not valid JSON"):
+        load_checkpoint(huge)
 
 
 @pytest.mark.parametrize("kind", KINDS)
