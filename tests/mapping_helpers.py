@@ -283,3 +283,16 @@ class TinyDriveLoader:
         pts = pts.copy()
         pts[::97] = np.nan
         return Frame(index, 0.1 * index, pts, calib, perception={"front": per})
+
+
+def save_sign_map(path: Path) -> Path:
+    """A small map of three frames of :func:`sign_scene` (seed 0) saved at ``path``."""
+    from uplam.mapping import MapBuilder
+
+    rng = np.random.default_rng(0)
+    builder = MapBuilder()
+    for i in range(3):
+        calib, per, pts = sign_scene(rng)
+        frame = Frame(i, 0.1 * i, pts, calib, perception={"front": per})
+        builder.integrate(frame, None, se3_from_se2(0.2 * i, 0.1, 0.05))
+    return builder.map.save(path)

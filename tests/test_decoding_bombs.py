@@ -19,13 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mapping_helpers import sign_scene
+from mapping_helpers import save_sign_map
 from simulation_support import small_config
-from uplam.data import Frame
 from uplam.datasets.folder import GT_MAX_CELLS, DriveFormatError, FolderDataset, write_drive
-from uplam.geometry import se3_from_se2
 from uplam.io.npz import MemberSpec, NpzError, read_npz
-from uplam.mapping import MapBuilder, MapFormatError, PanopticMap
+from uplam.mapping import MapFormatError, PanopticMap
 from uplam.mapping.map_file import HEADER_NAME
 from uplam.simulation import SyntheticDrive
 
@@ -136,13 +134,7 @@ def test_object_members_are_never_unpickled(tmp_path):
 
 @pytest.fixture(scope="module")
 def map_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    rng = np.random.default_rng(0)
-    builder = MapBuilder()
-    for i in range(3):
-        calib, per, pts = sign_scene(rng)
-        frame = Frame(i, 0.1 * i, pts, calib, perception={"front": per})
-        builder.integrate(frame, None, se3_from_se2(0.2 * i, 0.1, 0.05))
-    return builder.map.save(tmp_path_factory.mktemp("map") / "map.npz")
+    return save_sign_map(tmp_path_factory.mktemp("map") / "map.npz")
 
 
 def _map_bomb(map_file: Path, path: Path, cells: int, one_tile: bool) -> Path:
