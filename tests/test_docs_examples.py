@@ -169,6 +169,19 @@ def _mapping_doc(ns: Namespace, cwd: Path) -> None:
     ns["other"] = _built_map(_drive(frames=2))
 
 
+def _monday_map(ns: Namespace, cwd: Path) -> None:
+    (cwd / "maps" / "monday").mkdir(parents=True)
+    _built_map(_drive(frames=2)).save(cwd / "maps" / "monday" / "map.npz")
+    ns.update(cfg=None, new_drive=_drive(frames=3, seed=1))
+
+
+def _check_tuesday(ns: Namespace) -> None:
+    from uplam.mapping import PanopticMap
+
+    merged = PanopticMap.load("tuesday.npz")
+    assert merged.num_cells > ns["old"].num_cells
+
+
 def _online_stream(ns: Namespace, cwd: Path) -> None:
     from uplam.localization import planar_increments
 
@@ -305,6 +318,12 @@ EXAMPLES = [
     Example("docs/map-format.md", "import json, zipfile, numpy as np", prelude=_map_file),
     Example(
         "docs/mapping.md", "from uplam.mapping import MapBuilder, PanopticMap", prelude=_mapping_doc
+    ),
+    Example(
+        "docs/mapping.md",
+        "from uplam.data import iter_frames",
+        prelude=_monday_map,
+        check=_check_tuesday,
     ),
     Example(
         "docs/perception-network.md",
