@@ -24,8 +24,14 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    import logging
+
     out = tmp_path_factory.mktemp("demo")
-    result = CliRunner().invoke(app, ["demo", "--quick", "--no-progress", "--out", str(out)])
+    # without pytest's root handlers, as in a terminal: the command's logging.basicConfig
+    # then installs its own, which would print every filter note once more
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(logging.getLogger(), "handlers", [])
+        result = CliRunner().invoke(app, ["demo", "--quick", "--no-progress", "--out", str(out)])
     assert result.exit_code == 0, result.output
     return out, result.output
 
@@ -108,6 +114,23 @@ def test_quick_demo_details(quick_run):
         assert all(0.0 <= v["share"] <= 1.0 and v["cells"] >= 0 for v in entry.values())
     report = (out / "report.md").read_text()
     assert "over the cells measured at least twice" in report
+
+
+def test_quick_demo_reports_low_overlap_runs_once(quick_run):
+    out, output = quick_run
+    d = json.loads((out / "details.json").read_text())
+    low = [
+        (variant, seed)
+        for variant, seeds in d["localization_per_seed"].items()
+        if variant not in d["shared_runs"]
+        for seed, entry in seeds.items()
+        if entry["filter_stats"]["low_overlap_updates"] > 0
+    ]
+    lines = [x for x in output.splitlines() if "localization runs had frames" in x]
+    assert len(lines) == (1 if low else 0)
+    if low:
+        assert lines[0].startswith(f"warning: {len(low)} of the ")
+    assert "WARNING uplam" not in output  # no raw log line per filter
 
 
 def test_shared_variants_follow_the_configuration():

@@ -6,12 +6,16 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from uplam.cli.filter_notes import FilterNotes
 from uplam.cli.options import ConfigFileOption, OverridesOption
 from uplam.config import ConfigError, load_config
+
+if TYPE_CHECKING:
+    from uplam.demo.pipeline import DemoResult
 
 
 def demo(
@@ -58,7 +62,8 @@ def demo(
         typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=2) from None
     start = time.perf_counter()
-    result = run_demo(cfg, progress=progress)
+    with FilterNotes() as notes:  # printed once below, not once per filter
+        result = run_demo(cfg, progress=progress)
     result.timings["total_s"] = round(time.perf_counter() - start, 3)
     command = "uplam " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["demo"] else "uplam demo"
     try:
@@ -71,4 +76,29 @@ def demo(
         metrics, details = write_outputs(result, folder.path, quick=quick, command=command)
         folder.complete()
     print_tables(metrics, details)
+    for line in _filter_warnings(result, notes):
+        typer.echo(f"warning: {line}", err=True)
     typer.echo(f"wrote {folder.path} ({result.timings['total_s']:.1f} s)")
+
+
+def _filter_warnings(result: DemoResult, notes: FilterNotes) -> list[str]:
+    """One line for the localization runs with low-overlap updates (the lost-track figure of
+    docs/localization.md; their counts are in details.json), and the filters' other notes,
+    each distinct text once."""
+    distinct = [k for k, v in result.shared.items() if k == v]
+    runs = [(key, run) for key in distinct for run in result.runs[key]]
+    low = [(key, run) for key, run in runs if run.stats.low_overlap_updates]
+    lines = []
+    if low:
+        shown = ", ".join(
+            f"{key} seed {run.seed}: {run.stats.low_overlap_updates}" for key, run in low[:6]
+        )
+        more = f" and {len(low) - 6} more" if len(low) > 6 else ""
+        threshold = result.config.localization.low_overlap_fraction
+        lines.append(
+            f"{len(low)} of the {len(runs)} localization runs had frames whose particles compared "
+            f"under {threshold:.0%} of the local map with mapped cells (the drive leaving the "
+            f"mapped area, or a lost filter; frames per run: {shown}{more}); "
+            "details.json has every run's filter counters"
+        )
+    return lines + notes.lines(1, skip=("low_overlap",))

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import numpy as np
 import typer
 
+from uplam.cli.filter_notes import FilterNotes
 from uplam.cli.options import (
     ConfigFileOption,
     DeviceOption,
@@ -160,7 +161,7 @@ def localize(
         raise refused(exc) from None
     warnings = _plausibility_warnings(ds, reference, str(dataset), cfg)
     try:
-        with _FilterNotes() as notes:
+        with FilterNotes() as notes:
             runs = localizer.run(
                 ds,
                 seeds=cfg.evaluation.seeds,
@@ -274,45 +275,6 @@ _TABLE_ERRORS = (
     ("rmse", "translational", "RMSE trans"),
     ("rmse", "yaw", "RMSE yaw"),
 )
-
-
-class _FilterNotes(logging.Handler):
-    """The particle filters' logged warnings (a lost-track figure, empty local maps, ...)
-    while ``uplam localize`` runs, so that it prints them in its own ``warning: DRIVE: ...``
-    format, once for all seeds, and lists them in metrics.json. While it is attached to the
-    ``uplam.localization`` logger, that logger's records do not propagate (to the command's
-    own root handler, or Python's last-resort one): each note is printed once, by the
-    command."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.messages: list[str] = []
-        self._propagate = True
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.messages.append(record.getMessage())
-
-    def __enter__(self) -> _FilterNotes:
-        log = logging.getLogger("uplam.localization")
-        self._propagate = log.propagate
-        log.propagate = False
-        log.addHandler(self)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        log = logging.getLogger("uplam.localization")
-        log.removeHandler(self)
-        log.propagate = self._propagate
-
-    def lines(self, seeds: int) -> list[str]:
-        """The distinct messages in order, each with how many of the seeds' filters gave it."""
-        counts: dict[str, int] = {}
-        for text in self.messages:
-            counts[text] = counts.get(text, 0) + 1
-        return [
-            text if seeds == 1 else f"{text} ({n} of the {seeds} seeds' filters)"
-            for text, n in counts.items()
-        ]
 
 
 def _plausibility_warnings(

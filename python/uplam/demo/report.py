@@ -76,7 +76,11 @@ def build_details(result: DemoResult) -> dict[str, Any]:
     cfg = result.config
     per_seed = {
         key: {
-            str(r.seed): r.summary.to_dict() if r.summary is not None else None
+            str(r.seed): None
+            if r.summary is None
+            # the filter's counters beside the errors: e.g. low_overlap_updates, the frames
+            # whose particles compared under localization.low_overlap_fraction of the local map
+            else {**r.summary.to_dict(), "filter_stats": r.stats.to_dict()}
             for r in result.runs[key]
         }
         for key in VARIANTS

@@ -582,7 +582,11 @@ class ParticleFilter:
             logger.debug(message)
         else:
             self._warned.add(kind)
-            logger.warning("%s (further occurrences are counted in FilterStats)", message)
+            logger.warning(
+                "%s (further occurrences are counted in FilterStats)",
+                message,
+                extra={"filter_note": kind},
+            )
 
 
 def _check_on_invalid(on_invalid: str) -> None:
