@@ -252,11 +252,35 @@ def test_a_special_tile_store_chunk_is_refused(saved_map: Path, tmp_path: Path, 
     _assert_refused(lambda: TileStore(store.path).load(), chunk, kind, TileStoreError)
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_a_special_config_file_is_refused(tmp_path: Path, kind: str) -> None:
+def test_a_device_as_config_file_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "config.yaml"
-    _make_special(path, kind)
-    _assert_refused(lambda: load_config(path), path, kind, ConfigError)
+    _make_special(path, "zero")
+    _assert_refused(lambda: load_config(path), path, "zero", ConfigError)
+
+
+def test_a_config_or_drive_list_from_a_pipe_is_read(tmp_path: Path) -> None:
+    # --config <(...) / --drives-from <(find ...): process substitution gives a pipe, which
+    # the command line's own files may be (files inside shared data may not)
+    import threading
+
+    from uplam.cli.map_cmd import read_drive_list
+
+    for name, text in (("config.yaml", "mapping:\n  resolution_m: 0.2\n"), ("list", "a\nb\n")):
+        pipe = tmp_path / name
+        os.mkfifo(pipe)
+
+        def write(pipe: Path = pipe, text: str = text) -> None:
+            with open(pipe, "w", encoding="utf-8") as handle:
+                handle.write(text)
+
+        writer = threading.Thread(target=write, daemon=True)
+        writer.start()
+        if name == "list":
+            assert read_drive_list(str(pipe)) == [tmp_path / "a", tmp_path / "b"]
+        else:
+            assert load_config(pipe).mapping.resolution_m == 0.2
+        writer.join(GUARD_S)
+        assert not writer.is_alive()
 
 
 def test_a_config_file_of_hundreds_of_megabytes_is_not_read(tmp_path: Path) -> None:

@@ -366,11 +366,17 @@ def read_drive_list(source: str) -> list[Path]:
     if source == "-":
         text, base = sys.stdin.read(), None
     else:
+        from uplam.io.files import read_text_or_pipe
+
         list_file = Path(source).expanduser()
         try:
-            text = list_file.read_text(encoding="utf-8")
+            # a regular file or a pipe (<(find ...)), not a device; a list of a million
+            # drives is about 100 MB
+            text = read_text_or_pipe(list_file, 1 << 30, "drive list", ValueError)
         except (OSError, UnicodeDecodeError) as exc:
             raise ValueError(f"--drives-from: cannot read {source} ({exc})") from None
+        except ValueError as exc:
+            raise ValueError(f"--drives-from: {exc}") from None
         base = list_file.parent
     paths = []
     for line in text.splitlines():

@@ -12,7 +12,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator
 
 from uplam.io.atomic import atomic_write_text
-from uplam.io.files import read_regular_text
+from uplam.io.files import read_text_or_pipe
 
 ModelT = TypeVar("ModelT", bound="ConfigModel")
 # a configuration is a few kB of YAML: a larger file is no configuration (or a sparse file)
@@ -110,11 +110,12 @@ class ConfigModel(BaseModel):
     @classmethod
     def from_yaml(cls: type[ModelT], path: str | Path) -> ModelT:
         """The configuration in the YAML file ``path``: a regular file (symbolic links
-        followed) of at most :data:`CONFIG_MAX_BYTES` (16 MiB); a FIFO, a device, a folder
-        or a larger file raises :class:`ConfigError` naming it."""
+        followed) or a pipe (``--config <(...)``) of at most :data:`CONFIG_MAX_BYTES`
+        (16 MiB); a device, a folder or a larger file raises :class:`ConfigError` naming
+        it."""
         p = Path(path)
         try:
-            text = read_regular_text(p, CONFIG_MAX_BYTES, "config file", ConfigError)
+            text = read_text_or_pipe(p, CONFIG_MAX_BYTES, "config file", ConfigError)
             data = yaml.load(text, Loader=_UniqueKeyLoader)
         except ConfigError:
             raise  # a FIFO, a device, too large (else taken for a ValueError below)

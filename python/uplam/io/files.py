@@ -138,3 +138,26 @@ def read_regular_text(
     :func:`read_regular_bytes`), decoded with ``encoding`` (``UnicodeDecodeError`` passes
     through). Line endings are kept as they are (what ``newline=""`` gives, e.g. for csv)."""
     return read_regular_bytes(path, max_bytes, what, error).decode(encoding)
+
+
+def read_text_or_pipe(
+    path: str | Path,
+    max_bytes: int,
+    what: str,
+    error: ErrorFactory = ValueError,
+    encoding: str = "utf-8",
+) -> str:
+    """The text of ``path`` when it is a regular file (:func:`read_regular_text`) or a pipe
+    (``--config <(...)``, process substitution: read in blocking mode, as ``cat`` would, up
+    to ``max_bytes``); devices and other special files raise ``error`` as there. For the
+    files a user names on the command line (a config, a drive list), not for files inside
+    shared data, where a FIFO would only make a reader wait."""
+    p = Path(path)
+    st = os.stat(p)
+    if not stat.S_ISFIFO(st.st_mode):
+        return read_regular_text(p, max_bytes, what, error, encoding)
+    with open(p, "rb") as handle:
+        data = handle.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise error(f"{p}: more than {format_bytes(max_bytes)} from a pipe; not a {what}")
+    return data.decode(encoding)
