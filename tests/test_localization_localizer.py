@@ -76,6 +76,21 @@ def test_localizer_runs_seeds_in_lockstep_and_reports_errors():
     np.testing.assert_array_equal(again[0].estimates, runs[1].estimates)
 
 
+def test_localizer_without_progress_makes_no_tqdm(monkeypatch):
+    # a tqdm object, even a disabled one, starts tqdm's monitor thread in a library user's
+    # process
+    import uplam.localization.localizer as localizer_module
+
+    def no_tqdm(*args, **kwargs):
+        raise AssertionError("tqdm constructed with progress=False")
+
+    monkeypatch.setattr(localizer_module, "tqdm", no_tqdm)
+    runs = Localizer(ROAD, UplamConfig(), local_maps=local_map).run(
+        RoadDrive(), seeds=[0], progress=False
+    )
+    assert len(runs) == 1
+
+
 def test_localizer_inputs():
     drive = RoadDrive(n=4)
     loc = Localizer(ROAD, local_maps=local_map)

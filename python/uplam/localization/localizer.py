@@ -229,7 +229,9 @@ class Localizer:
         overlaps = np.zeros((len(seeds), n, 2))  # best, weighted mean
         statuses: list[list[str]] = [[] for _ in seeds]
         stamps = np.zeros(n)
-        for i in tqdm(range(n), desc="localize", unit="frame", disable=not progress):
+        # no tqdm object without a bar: constructing one starts tqdm's monitor thread
+        frames = tqdm(range(n), desc="localize", unit="frame") if progress else range(n)
+        for i in frames:
             frame = dataset[i]
             stamps[i] = frame.timestamp
             local = self.local_map(frame)

@@ -136,7 +136,9 @@ def kiss_icp_poses(
     odometry = KissICP(config=config)
     lidar_poses = np.empty((n, 4, 4), dtype=np.float64)
     dropped = 0
-    for i in tqdm(range(n), desc="kiss-icp odometry", unit="scan", disable=not progress):
+    # no tqdm object without a bar: constructing one starts tqdm's monitor thread
+    scans = tqdm(range(n), desc="kiss-icp odometry", unit="scan") if progress else range(n)
+    for i in scans:
         pts = np.asarray(load(i))[:, :3].astype(np.float64)
         finite = np.isfinite(pts).all(axis=1)
         dropped += int((~finite).sum())
