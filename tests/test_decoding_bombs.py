@@ -333,3 +333,16 @@ def test_a_blosc_chunk_bomb_is_refused_from_its_frame_header(map_file, tmp_path)
     # the same store without the bomb reads back the map
     again = write_map(panoptic_map, tmp_path / "again.zarr")
     assert TileStore(again.path).load().raw_cells().equals(panoptic_map.raw_cells())
+
+
+def test_a_store_header_claiming_more_tiles_than_it_can_hold_is_refused(map_file, tmp_path):
+    pytest.importorskip("zarr")
+    from uplam.distributed import TileStore, TileStoreError, write_map
+
+    store = write_map(PanopticMap.load(map_file), tmp_path / "map.zarr")
+    meta_path = store.path / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    meta["attributes"]["uplam"]["num_tiles"] = 10**9  # its index: 16 GB of coordinates
+    meta_path.write_text(json.dumps(meta))
+    with small_and_quick(), pytest.raises(TileStoreError, match="header counts disagree"):
+        TileStore(store.path)

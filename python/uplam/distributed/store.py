@@ -683,6 +683,17 @@ class TileStore:
         if self._taxonomy.num_classes != self._grid.num_classes:
             raise self._fail("taxonomy and num_classes disagree")
         t, k = self._grid.tile_size, self._grid.num_classes
+        # the counts bound what reading the index allocates: refused here when they disagree
+        sx, sy = self._shape
+        if (
+            min(sx, sy, self._num_tiles, self._num_cells, self._num_landmarks) < 0
+            or self._num_tiles > sx * sy
+            or not self._num_tiles <= self._num_cells <= self._num_tiles * t * t
+        ):
+            raise self._fail(
+                f"header counts disagree: {self._num_cells} cells in {self._num_tiles} tiles "
+                f"of {t} x {t} cells in a {sx} x {sy} tile array"
+            )
         self._cell_arrays: dict[str, Any] = {}
         self._chunk_dirs: dict[str, Path | None] = {}
         for name, (dtype, per_class) in CELL_ARRAYS.items():
