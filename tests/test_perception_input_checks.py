@@ -104,9 +104,9 @@ def test_a_multi_drive_build_reports_each_drives_perception_warning_once(
     _rewrite_logits(drive, lambda o: np.exp(_log_softmax(o)))
     (drive / "lidar" / "000000.bin").write_bytes(b"\0" * 16)  # another recording, one point
     out = tmp_path / "fleet"
-    result = CliRunner().invoke(
-        app, ["map", str(simulated), str(drive), "--out", str(out), "--no-progress"]
-    )
+    # one partition per frame: each reads the drive anew, the build reports it once
+    args = ["--out", str(out), "--no-progress", "--set", "distributed.chunk_frames=1"]
+    result = CliRunner().invoke(app, ["map", str(simulated), str(drive), *args])
     assert result.exit_code == 0, result.output
     lines = [line for line in result.stderr.splitlines() if "'logits' look like" in line]
     assert len(lines) == 1 and lines[0].startswith(f"warning: {drive}: "), result.stderr

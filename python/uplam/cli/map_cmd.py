@@ -322,17 +322,16 @@ def drive_warnings(ds: Any, poses: Any, label: str, frames: int = 1) -> list[str
     return lines
 
 
-# Drives of a multi-drive build whose first frame the checks read (image sizes, and the
-# perception input checks of its loader): a fleet's drives usually come from one pipeline,
-# and reading a frame costs about 20 ms a drive here (the pose, timestamp and calibration
-# checks of every drive about 5 ms)
+# Drives of a multi-drive build whose first frame the plausibility checks read (for the image
+# sizes): a fleet's drives usually come from one rig, and reading a frame costs about 20 ms a
+# drive here (the pose, timestamp and calibration checks of every drive about 5 ms). The
+# loaders' perception checks run in the build itself, on every drive (BuildResult.warnings).
 FLEET_FRAME_CHECKS = 8
 
 
 def _fleet_warnings(datasets: list[Path], dataloader: str | None, poses: str) -> list[str]:
     """:func:`drive_warnings` of each drive of a multi-drive build (the first frame read for
-    the first FLEET_FRAME_CHECKS drives only), opened here only for the checks, and the
-    perception warnings of its loader (e.g. probabilities stored as logits), printed and
+    the first FLEET_FRAME_CHECKS drives only), opened here only for the checks, printed and
     returned as ``DRIVE: message`` lines; a drive that cannot be opened is left to the build
     to report (or skip)."""
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
@@ -350,9 +349,6 @@ def _fleet_warnings(datasets: list[Path], dataloader: str | None, poses: str) ->
             continue
         frames = 1 if number < FLEET_FRAME_CHECKS else 0
         lines += drive_warnings(ds, table, str(path), frames)
-        for text in _dataset_warnings(ds):
-            typer.echo(f"warning: {path}: {text}", err=True)
-            lines.append(f"{path}: {text}")
     return lines
 
 
@@ -518,8 +514,8 @@ def map_command(
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
         try:
-            # the loaders' logged warnings: printed (and recorded) by _fleet_warnings for the
-            # drives it reads a frame of, not once more by the build's own reads
+            # the loaders' logged warnings: the build reports them once per drive (its
+            # warnings), not Python's last-resort handler once per read
             with abandon_unfinished(fleet_folder), _loader_warnings_printed_here():
                 fleet_warnings = _fleet_warnings(datasets, dataloader, poses)
                 fleet_map(

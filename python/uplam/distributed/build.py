@@ -98,8 +98,10 @@ class BuildResult:
     the counters of :class:`uplam.mapping.FrameReport`; (F,) arrays, drives and frames in
     order); counters: their totals;
     partitions, blocks, workers: the size of the job; timings_s: seconds per stage; skipped:
-    the drives left out (``skip_bad_drives``), in drive order; warnings: one line each, e.g.
-    drives whose map times overlap (:class:`ClockOverlapWarning`, also issued as a warning).
+    the drives left out (``skip_bad_drives``), in drive order; warnings: one line each: each
+    drive's loader findings about its input (``DRIVE: ...``, e.g. probabilities stored as
+    logits), then drives whose map times overlap (:class:`ClockOverlapWarning`, also issued
+    as a warning).
     """
 
     store: Any
@@ -468,6 +470,15 @@ class _Job:
         summaries = self.leave_out_failed(gathered)
         self.timings["partials"] = time.perf_counter() - t0
         notes = []
+        # the loaders' findings about each drive's input, from its first partition that has
+        # any: every partition reads the drive anew and checks the first file it reads, so
+        # the others repeat them with other file names
+        reported: set[int] = set()
+        for s in sorted(summaries, key=lambda s: (s.drive, s.start)):
+            if s.warnings and s.drive not in reported:
+                reported.add(s.drive)
+                path = self.given_paths[self.drive_ids[s.drive]]
+                notes += [f"{path}: {line}" for line in s.warnings]
         overlap = self.clock_overlap(summaries)
         if overlap is not None:
             # stacklevel: the caller of build_map

@@ -102,7 +102,9 @@ class PartialMap:
     the partition's own landmark table (ids from 1); track_entry / track_exit: the tracker
     state after the first / last frame with associated points (None: no such frame), to
     continue the tracks across partitions; reports: per-frame columns (see
-    :func:`report_columns`); counters: their totals.
+    :func:`report_columns`); counters: their totals; warnings: what the drive's loader found
+    about its input while the partition read it (e.g. ``FolderDataset.perception_warnings``:
+    probabilities stored as logits), one line each.
     """
 
     partition: int
@@ -118,6 +120,7 @@ class PartialMap:
     track_exit: TrackState | None
     reports: dict[str, np.ndarray]
     counters: dict[str, int]
+    warnings: tuple[str, ...] = ()
 
     @property
     def num_cells(self) -> int:
@@ -150,6 +153,7 @@ class PartialMap:
             track_exit=self.track_exit,
             reports=self.reports,
             counters=self.counters,
+            warnings=self.warnings,
         )
 
 
@@ -169,6 +173,7 @@ class PartialSummary:
     track_exit: TrackState | None
     reports: dict[str, np.ndarray]
     counters: dict[str, int]
+    warnings: tuple[str, ...] = ()
 
     def landmark_part(self) -> PartitionLandmarks:
         """What the landmark fold needs of this partition."""
@@ -250,7 +255,14 @@ def build_partial(partition: Partition, config: Mapping[str, Any]) -> PartialMap
         track_exit=exit_state,
         reports=reports,
         counters=builder.counters.to_dict(),
+        warnings=_loader_warnings(dataset),
     )
+
+
+def _loader_warnings(dataset: object) -> tuple[str, ...]:
+    """The dataset's ``perception_warnings`` (a list of lines, where its loader keeps one)."""
+    found = getattr(dataset, "perception_warnings", None)
+    return tuple(str(w) for w in found) if isinstance(found, list) else ()
 
 
 def summarize(partial: PartialMap | DriveFailure) -> PartialSummary | DriveFailure:
