@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from uplam.config.simulation import SimulationConfig
 
 
@@ -17,3 +19,12 @@ def small_config(seed: int = 0, frames: int = 6, **camera: int) -> SimulationCon
             "camera": cam,
         }
     )
+
+
+def write_small_drive(out: Path) -> Path:
+    """A 2-frame drive folder of a small seed-3 town at ``out`` (for the file-format tests)."""
+    from uplam.datasets.folder import write_drive
+    from uplam.simulation import SyntheticDrive
+
+    write_drive(SyntheticDrive(small_config(seed=3, frames=2)), out, source={"generator": "test"})
+    return out

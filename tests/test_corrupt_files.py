@@ -13,13 +13,12 @@ import numpy as np
 import pytest
 
 from mapping_helpers import save_sign_map
-from simulation_support import small_config
+from simulation_support import write_small_drive
 from uplam.config import ConfigError, load_config
-from uplam.datasets.folder import DriveFormatError, FolderDataset, write_drive
+from uplam.datasets.folder import DriveFormatError, FolderDataset
 from uplam.datasets.kitti import parse_timestamps
 from uplam.mapping import MapFormatError, PanopticMap
 from uplam.mapping.map_file import HEADER_NAME
-from uplam.simulation import SyntheticDrive
 
 
 @pytest.fixture(scope="module")
@@ -111,9 +110,7 @@ def test_deeply_nested_header_json_is_a_map_format_error(map_file, tmp_path):
 
 @pytest.fixture(scope="module")
 def drive_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("drive") / "town"
-    write_drive(SyntheticDrive(small_config(seed=3, frames=2)), out, source={"generator": "test"})
-    return out
+    return write_small_drive(tmp_path_factory.mktemp("drive") / "town")
 
 
 def _copy(drive_folder: Path, tmp_path: Path) -> Path:

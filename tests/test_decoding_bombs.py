@@ -20,12 +20,11 @@ import numpy as np
 import pytest
 
 from mapping_helpers import save_sign_map
-from simulation_support import small_config
-from uplam.datasets.folder import GT_MAX_CELLS, DriveFormatError, FolderDataset, write_drive
+from simulation_support import write_small_drive
+from uplam.datasets.folder import GT_MAX_CELLS, DriveFormatError, FolderDataset
 from uplam.io.npz import MemberSpec, NpzError, read_npz
 from uplam.mapping import MapFormatError, PanopticMap
 from uplam.mapping.map_file import HEADER_NAME
-from uplam.simulation import SyntheticDrive
 
 # every bomb below declares more than this; a reader that allocated what it declares fails
 BOMB_BYTES = 256 << 20
@@ -205,9 +204,7 @@ def test_a_map_member_declaring_another_shape_than_the_header_is_refused(map_fil
 
 @pytest.fixture(scope="module")
 def drive_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("drive") / "town"
-    write_drive(SyntheticDrive(small_config(seed=3, frames=2)), out, source={"generator": "test"})
-    return out
+    return write_small_drive(tmp_path_factory.mktemp("drive") / "town")
 
 
 def _copy(drive_folder: Path, tmp_path: Path) -> Path:
