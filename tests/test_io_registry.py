@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -182,7 +183,12 @@ def test_a_complete_run_folder_says_what_produced_it(tmp_path, monkeypatch):
     again = RunFolder.open(tmp_path / "out", tmp_path / "results")
     again.begin_writing("summary.json")
     assert not (folder.path / "run.json").exists()
-    # a new results/<timestamp>/ run gets one too, and becomes latest only then
-    run = RunFolder.open(None, tmp_path / "results")
+    # a new results/<timestamp>/ run gets one too, and becomes latest only then; its start is
+    # the command's (given), not when the folder was opened
+    from uplam.io.results import RunStart
+
+    began = RunStart(datetime(2026, 1, 2, 3, 4, 5, tzinfo=timezone.utc), time.monotonic() - 60)
+    run = RunFolder.open(None, tmp_path / "results", began)
     run.complete()
-    assert (tmp_path / "results" / "latest" / "run.json").is_file()
+    late = json.loads((tmp_path / "results" / "latest" / "run.json").read_text())
+    assert late["started_utc"] == "2026-01-02T03:04:05+00:00" and late["elapsed_s"] >= 60

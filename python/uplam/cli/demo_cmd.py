@@ -46,7 +46,9 @@ def demo(
     writes report.md, metrics.json, details.json, figures and the resolved config."""
     from uplam.cli.interrupts import abandon_unfinished
     from uplam.demo import demo_config, print_tables, run_demo, write_outputs
-    from uplam.io.results import OutputFolderError, RunFolder, check_output_dir
+    from uplam.io.results import OutputFolderError, RunFolder, RunStart, check_output_dir
+
+    started = RunStart()  # for run.json: the folder is opened once the results are there
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -67,7 +69,7 @@ def demo(
     result.timings["total_s"] = round(time.perf_counter() - start, 3)
     command = "uplam " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["demo"] else "uplam demo"
     try:
-        folder = RunFolder.open(out, root)
+        folder = RunFolder.open(out, root, started)
     except OutputFolderError as exc:
         typer.echo(f"error: --out: {exc}", err=True)
         raise typer.Exit(code=1) from None

@@ -104,9 +104,11 @@ def localize(
     from uplam.cli.interrupts import abandon_unfinished
     from uplam.data.dataset import check_taxonomy
     from uplam.data.registry import DataloaderRegistry
-    from uplam.io.results import OutputFolderError, RunFolder, check_output_dir
+    from uplam.io.results import OutputFolderError, RunFolder, RunStart, check_output_dir
     from uplam.localization import Localizer
     from uplam.localization.ablations import ablation_config
+
+    started = RunStart()  # for run.json: the folder is opened once the runs are done
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -177,7 +179,7 @@ def localize(
         warnings.append(f"{dataset}: {text}")
 
     try:
-        folder = RunFolder.open(out, cfg.run.results_dir)
+        folder = RunFolder.open(out, cfg.run.results_dir, started)
     except OutputFolderError as exc:
         raise refused(exc) from None
     with abandon_unfinished(folder):

@@ -489,9 +489,11 @@ def map_command(
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.io import OutputFolderError, RunFolder, atomic_write_text
+    from uplam.io.results import RunStart
     from uplam.mapping import MapBuilder
     from uplam.perception.providers import resolve_perception
 
+    started = RunStart()  # for run.json
     try:
         cfg = load_config(config, list(overrides or []))
         if method is not None:
@@ -510,7 +512,7 @@ def map_command(
         from uplam.distributed.cli import fleet_map
 
         try:
-            fleet_folder = RunFolder.open(out, cfg.run.results_dir)
+            fleet_folder = RunFolder.open(out, cfg.run.results_dir, started)
         except OutputFolderError as exc:
             raise _fail(f"--out: {exc}") from None
         try:
@@ -578,7 +580,7 @@ def map_command(
         typer.echo(f"warning: {dataset}: {text}", err=True)
 
     try:
-        folder = RunFolder.open(out, cfg.run.results_dir)
+        folder = RunFolder.open(out, cfg.run.results_dir, started)
     except OutputFolderError as exc:
         raise _fail(f"--out: {exc}") from None
     with abandon_unfinished(folder), _loader_warnings_printed_here():

@@ -187,6 +187,16 @@ def follow_latest(path: str | Path) -> Path:
     return target if _run_key(name) is not None and target.is_dir() else p
 
 
+@dataclass(frozen=True)
+class RunStart:
+    """When a command began (UTC wall time, and a monotonic clock for the elapsed time):
+    taken when the command starts, as its run folder may be opened only when its results
+    are there (``uplam demo``, ``uplam localize``)."""
+
+    utc: datetime = field(default_factory=lambda: datetime.now(timezone.utc))
+    monotonic: float = field(default_factory=time.monotonic)
+
+
 RUN_RECORD = "run.json"
 """The file of a complete run folder that says what produced it (:func:`run_record`)."""
 
@@ -215,9 +225,9 @@ def run_record(folder: RunFolder) -> dict[str, object]:
             name: os.environ.get(name)
             for name in ("RAYON_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
         },
-        "started_utc": folder.started_utc.isoformat(timespec="seconds"),
+        "started_utc": folder.started.utc.isoformat(timespec="seconds"),
         "finished_utc": finished.isoformat(timespec="seconds"),
-        "elapsed_s": round(time.monotonic() - folder.started_monotonic, 3),
+        "elapsed_s": round(time.monotonic() - folder.started.monotonic, 3),
     }
 
 
@@ -232,18 +242,21 @@ class RunFolder:
     path: Path
     created_from: Path | None  # outermost folder this run created; None: ``path`` existed
     new_run: bool = False  # a results/<timestamp>/ folder, linked as latest when complete
-    started_utc: datetime = field(default_factory=lambda: datetime.now(timezone.utc))
-    started_monotonic: float = field(default_factory=time.monotonic)
+    started: RunStart = field(default_factory=RunStart)  # when the command began
 
     @classmethod
-    def open(cls, out: str | Path | None, results_root: str | Path) -> RunFolder:
+    def open(
+        cls, out: str | Path | None, results_root: str | Path, started: RunStart | None = None
+    ) -> RunFolder:
         """``out`` itself (created with its parents if needed), or a new
-        ``results_root/<timestamp>/`` without ``out``; raises :class:`OutputFolderError`."""
+        ``results_root/<timestamp>/`` without ``out``; raises :class:`OutputFolderError`.
+        ``started``: when the command began (default: now), for :data:`RUN_RECORD`."""
+        start = RunStart() if started is None else started
         if out is None:
             run = create_run_dir(results_root, link_latest=False)
-            return cls(run, run, new_run=True)
+            return cls(run, run, new_run=True, started=start)
         created_from = first_missing_folder(output_path(out))
-        return cls(prepare_output_dir(out), created_from)
+        return cls(prepare_output_dir(out), created_from, started=start)
 
     def begin_writing(self, *markers: str) -> None:
         """Before the first output file: remove ``markers``, the files an earlier run in this
