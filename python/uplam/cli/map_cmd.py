@@ -269,14 +269,6 @@ def _low_in_image_share(counts: Any) -> str | None:
     )
 
 
-def _dataset_warnings(ds: Any) -> list[str]:
-    """The warnings the dataset's loader found about its perception input (e.g.
-    ``FolderDataset.perception_warnings``: probabilities stored as logits); none for a
-    loader without them."""
-    found = getattr(ds, "perception_warnings", None)
-    return [str(w) for w in found] if isinstance(found, list) else []
-
-
 @contextmanager
 def _loader_warnings_printed_here() -> Iterator[None]:
     """Keep the loaders' logged warnings off Python's last-resort stderr handler while the
@@ -485,7 +477,13 @@ def map_command(
     from tqdm import tqdm
 
     from uplam.config import ConfigError, load_config
-    from uplam.data.dataset import check_taxonomy, gt_map, gt_poses, time_origin
+    from uplam.data.dataset import (
+        check_taxonomy,
+        gt_map,
+        gt_poses,
+        perception_warnings,
+        time_origin,
+    )
     from uplam.data.pose_sources import parse_pose_spec, resolve_poses
     from uplam.data.registry import DataloaderRegistry
     from uplam.io import OutputFolderError, RunFolder, atomic_write_text
@@ -575,7 +573,7 @@ def map_command(
         except (KeyError, ValueError, FileNotFoundError, ImportError) as exc:
             raise _fail(error_text(exc)) from None
     # perception input warnings of the loader (e.g. probabilities stored as logits)
-    perception_found = _dataset_warnings(ds)
+    perception_found = perception_warnings(ds)
     for text in perception_found:
         typer.echo(f"warning: {dataset}: {text}", err=True)
 
@@ -627,7 +625,7 @@ def map_command(
         elapsed = time.perf_counter() - t0
         # perception warnings found in the loop (the first frame was not read before it),
         # then the association figures' own
-        for text in _dataset_warnings(ds)[len(perception_found) :]:
+        for text in perception_warnings(ds)[len(perception_found) :]:
             typer.echo(f"warning: {dataset}: {text}", err=True)
             warnings.append(f"{dataset}: {text}")
         c = builder.counters

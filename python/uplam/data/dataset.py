@@ -55,6 +55,14 @@ def time_origin(dataset: Dataset) -> float | None:
     return as_time_origin(getattr(dataset, "time_origin_s", None))
 
 
+def perception_warnings(dataset: object) -> list[str]:
+    """What the dataset's loader found about its perception input so far (e.g.
+    ``FolderDataset.perception_warnings``: probabilities stored as logits), one line each;
+    empty for a loader that keeps no such list."""
+    found = getattr(dataset, "perception_warnings", None)
+    return [str(w) for w in found] if isinstance(found, list) else []
+
+
 def as_time_origin(value: object, what: str = "time_origin_s") -> float | None:
     """``value`` as float seconds, or None for None; ValueError naming ``what`` when it is
     not a finite number."""

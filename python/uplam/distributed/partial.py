@@ -205,7 +205,7 @@ def build_partial(partition: Partition, config: Mapping[str, Any]) -> PartialMap
     frame's ``pose_world_vehicle`` (the rule of ``uplam map``). Map timestamps: the frames'
     plus the drive's ``time_origin_s`` as resolved on the client (the same for every chunk).
     """
-    from uplam.data.dataset import gt_poses
+    from uplam.data.dataset import gt_poses, perception_warnings
     from uplam.perception.providers import resolve_perception
 
     cfg = UplamConfig.from_data(dict(config), source="config")
@@ -255,14 +255,8 @@ def build_partial(partition: Partition, config: Mapping[str, Any]) -> PartialMap
         track_exit=exit_state,
         reports=reports,
         counters=builder.counters.to_dict(),
-        warnings=_loader_warnings(dataset),
+        warnings=tuple(perception_warnings(dataset)),
     )
-
-
-def _loader_warnings(dataset: object) -> tuple[str, ...]:
-    """The dataset's ``perception_warnings`` (a list of lines, where its loader keeps one)."""
-    found = getattr(dataset, "perception_warnings", None)
-    return tuple(str(w) for w in found) if isinstance(found, list) else ()
 
 
 def summarize(partial: PartialMap | DriveFailure) -> PartialSummary | DriveFailure:
