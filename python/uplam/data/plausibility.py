@@ -269,14 +269,15 @@ def check_calibration_plausibility(
                 )
             )
         cx, cy = float(cam.intrinsics[0, 2]), float(cam.intrinsics[1, 2])
-        fx, fy = cx / width, cy / height
+        # where the principal point lies, as fractions of the image's width and height
+        at_x, at_y = cx / width, cy / height
         lo, hi = PRINCIPAL_POINT_RANGE
-        if not (lo <= fx <= hi and lo <= fy <= hi):
+        if not (lo <= at_x <= hi and lo <= at_y <= hi):
             found.append(
                 Finding(
                     "camera-principal-point",
                     f"camera {name}: the principal point (cx, cy) = ({cx:g}, {cy:g}) px lies at "
-                    f"({fx:.2f}, {fy:.2f}) of the {width} x {height} image, far from its centre: "
+                    f"({at_x:.2f}, {at_y:.2f}) of the {width} x {height} image, far from its centre: "
                     "were the images resized or cropped without changing K, or are cx and cy "
                     "swapped?",
                 )
