@@ -277,8 +277,8 @@ def check_calibration_plausibility(
                 Finding(
                     "camera-principal-point",
                     f"camera {name}: the principal point (cx, cy) = ({cx:g}, {cy:g}) px lies at "
-                    f"({at_x:.2f}, {at_y:.2f}) of the {width} x {height} image, far from its centre: "
-                    "were the images resized or cropped without changing K, or are cx and cy "
+                    f"({at_x:.2f}, {at_y:.2f}) of the {width} x {height} image, far from its "
+                    "centre: were the images resized or cropped without changing K, or are cx and cy "
                     "swapped?",
                 )
             )
