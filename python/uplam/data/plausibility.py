@@ -278,8 +278,8 @@ def check_calibration_plausibility(
                     "camera-principal-point",
                     f"camera {name}: the principal point (cx, cy) = ({cx:g}, {cy:g}) px lies at "
                     f"({at_x:.2f}, {at_y:.2f}) of the {width} x {height} image, far from its "
-                    "centre: were the images resized or cropped without changing K, or are cx and cy "
-                    "swapped?",
+                    "centre: were the images resized or cropped without changing K, or are cx "
+                    "and cy swapped?",
                 )
             )
         # camera +y in the LiDAR frame is row 1 of R_cam_lidar (the column of its transpose)
